@@ -1,0 +1,158 @@
+"""`bench` command line. Every user error is one line on stderr and exit code 2."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from dataclasses import asdict, fields
+from pathlib import Path
+
+from bench.errors import UserError
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # argparse's own errors: one line, exit 2
+        raise UserError(f"{message} (see `{self.prog} --help`)")
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="bench", description="Benchmark RL fine-tuning methods for diffusion policies.")
+    sub = p.add_subparsers(dest="cmd", parser_class=_Parser, required=True)
+
+    ls = sub.add_parser("list", help="suites, tasks, methods and budgets")
+    ls.add_argument("--json", action="store_true")
+
+    run = sub.add_parser("run", help="run a sweep (resumes an existing results directory)")
+    run.add_argument("--suite", required=True)
+    run.add_argument("--tasks", default=None, help="a,b or all (default: the suite's default tasks)")
+    run.add_argument("--methods", required=True, help="m1,m2 or all")
+    run.add_argument("--seeds", default=None, help="number of seeds (default: the budget's)")
+    run.add_argument("--budget", default="quick")
+    run.add_argument("--results", default="results")
+    run.add_argument("--workers", type=int, default=None, help="concurrent trials (default: CPU count)")
+    run.add_argument("--ray-address", default=None)
+    run.add_argument("--scheduler", default="ray", choices=["ray", "serial"])
+    run.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
+                     help="override a setting: key (every method that has it), method.key, or policy.key")
+    run.add_argument("--threads", type=int, default=1, help="torch threads per trial")
+    run.add_argument("--gpus-per-trial", type=float, default=0.0)
+
+    rep = sub.add_parser("report", help="regenerate the leaderboard from results")
+    rep.add_argument("--results", default="results")
+    rep.add_argument("--out", default="reports")
+
+    dem = sub.add_parser("demos", help="build and cache demonstrations, print their quality")
+    dem.add_argument("--suite", required=True)
+    dem.add_argument("--tasks", default=None)
+    dem.add_argument("--budget", default="quick")
+    return p
+
+
+def _positive_int(text: str, what: str) -> int:
+    try:
+        v = int(text)
+    except (TypeError, ValueError):
+        raise UserError(f"{what} must be a positive integer, got {text!r}") from None
+    if v < 1:
+        raise UserError(f"{what} must be a positive integer, got {text!r}")
+    return v
+
+
+def cmd_list(args) -> None:
+    from bench.config import BUDGETS
+    from bench.registry import METHODS, SUITES
+
+    suites = {}
+    for n in SUITES.names():
+        s = SUITES.get(n)()
+        suites[n] = {"tasks": list(s.tasks), "default_tasks": list(s.default_tasks), "family": s.family}
+    methods = {}
+    for n in METHODS.names():
+        m = METHODS.get(n)
+        methods[n] = {"policy": m.policy, "config": asdict(m.Config()), "presets": m.presets,
+                      "group_resets": m.needs_group_resets}
+    budgets = {n: asdict(b) for n, b in BUDGETS.items()}
+    if args.json:
+        print(json.dumps({"suites": suites, "methods": methods, "budgets": budgets}, indent=2, default=str))
+        return
+    print("suites:")
+    for n, s in suites.items():
+        print(f"  {n:10s} tasks: {', '.join(s['tasks'])}\n  {'':10s} default: {', '.join(s['default_tasks'])}")
+    print("methods:")
+    for n, m in methods.items():
+        print(f"  {n:14s} policy: {m['policy']}")
+    print("budgets:")
+    for n, b in budgets.items():
+        print(f"  {n:9s} env_steps {b['env_steps']:>10,}  eval every {b['eval_every']:,}  seeds {b['seeds']}")
+
+
+def cmd_run(args) -> int:
+    from bench.config import get_budget, parse_sets
+    from bench.registry import METHODS, SUITES
+    from bench.scheduler import build_grid, run_sweep
+
+    suite = SUITES.get(args.suite)()
+    budget = get_budget(args.budget)
+    methods = METHODS.parse_list(args.methods)
+    tasks = suite.resolve_tasks(args.tasks)
+    seeds = _positive_int(args.seeds, "--seeds") if args.seeds is not None else budget.seeds
+    if args.workers is not None and args.workers < 1:
+        raise UserError(f"--workers must be a positive integer, got {args.workers}")
+    if args.gpus_per_trial < 0:
+        raise UserError("--gpus-per-trial must be >= 0")
+    suite.check_available()
+    grid = build_grid(args.suite, tasks, methods, seeds, args.budget, parse_sets(args.sets), args.threads)
+    if args.gpus_per_trial > 0 and args.scheduler == "serial":
+        import torch
+
+        if not torch.cuda.is_available():
+            raise UserError("--gpus-per-trial > 0 but no CUDA device is available; use --gpus-per-trial 0")
+    summary = run_sweep(grid, Path(args.results), args.scheduler, args.workers, args.ray_address,
+                        args.gpus_per_trial, log=lambda s: print(s, flush=True))
+    print(f"done: {summary['ran']} ran, {summary['failed']} failed; results in {args.results}/")
+    return 0
+
+
+def cmd_report(args) -> None:
+    from bench.report import generate
+
+    if not Path(args.results).is_dir():
+        raise UserError(f"results directory {args.results!r} does not exist; run `bench run` first or pass --results")
+    out = generate(Path(args.results), Path(args.out))
+    print(f"wrote {out['markdown']} and {out['html']}")
+
+
+def cmd_demos(args) -> None:
+    from bench.config import get_budget
+    from bench.data import demo_quality
+    from bench.pretrain import get_demos
+    from bench.registry import SUITES
+
+    suite = SUITES.get(args.suite)()
+    suite.check_available()
+    budget = suite.budget(get_budget(args.budget))
+    for task in suite.resolve_tasks(args.tasks):
+        episodes, key = get_demos(suite, task, budget.demo_episodes)
+        q = demo_quality(episodes)
+        print(f"{args.suite}/{task}: {q['episodes']} episodes, {q['transitions']} transitions, "
+              f"return {q['return_mean']:.2f}, success {q['success_rate']:.2f} (hash {key})", flush=True)
+
+
+def main(argv: list[str] | None = None) -> int:
+    os.environ.setdefault("RAY_AUTH_MODE", "disabled")
+    try:
+        args = _parser().parse_args(argv)
+        handler = {"list": cmd_list, "run": cmd_run, "report": cmd_report, "demos": cmd_demos}[args.cmd]
+        return handler(args) or 0
+    except UserError as exc:
+        print(f"bench: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("bench: interrupted; finished trials are saved, rerun the same command to resume", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,130 @@
+"""Typed configs: budgets, `--set key=value` overrides validated against dataclasses, stable hashes."""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import types
+import typing
+from dataclasses import dataclass, field, fields, is_dataclass, replace
+from typing import Any
+
+from bench.errors import UserError
+
+
+@dataclass(frozen=True)
+class Budget:
+    """How much every trial of a sweep may spend. Suites may scale a budget (see Suite.budget)."""
+
+    name: str
+    env_steps: int  # fine-tuning env steps per trial (equal for every method)
+    eval_every: int  # env steps between evaluations (the pretrained policy is evaluated at step 0)
+    eval_episodes: int
+    demo_episodes: int
+    pretrain_steps: int  # behaviour-cloning gradient steps
+    seeds: int  # default number of seeds
+    # Rollout size applied to every method alike (fields a method config does not have are skipped).
+    rollout: dict[str, int] = field(default_factory=dict)
+
+
+BUDGETS: dict[str, Budget] = {
+    b.name: b
+    for b in [
+        Budget("smoke", 1_536, 768, 16, 40, 300, 2,
+               {"n_envs": 8, "n_steps": 16, "batch_size": 256, "update_epochs": 2,
+                "n_groups": 4, "group_size": 4}),
+        Budget("quick", 40_000, 8_000, 64, 200, 3_000, 3,
+               {"n_envs": 32, "n_steps": 32, "batch_size": 1024, "n_groups": 8, "group_size": 8}),
+        Budget("standard", 1_000_000, 50_000, 100, 1_000, 20_000, 5, {}),
+        Budget("paper", 10_000_000, 200_000, 200, 4_000, 50_000, 10, {}),
+    ]
+}
+
+
+def get_budget(name: str) -> Budget:
+    if name not in BUDGETS:
+        raise UserError(f"unknown budget {name!r}; accepted: {', '.join(BUDGETS)}")
+    return BUDGETS[name]
+
+
+# ---------------------------------------------------------------------------------------------
+# --set overrides
+
+
+def _convert(text: str, tp: Any, key: str) -> Any:
+    origin = typing.get_origin(tp)
+    if origin in (typing.Union, types.UnionType):
+        args = [a for a in typing.get_args(tp) if a is not type(None)]
+        if text.lower() in ("none", "null"):
+            return None
+        return _convert(text, args[0], key)
+    if origin is typing.Literal:
+        allowed = typing.get_args(tp)
+        if text not in allowed:
+            raise UserError(f"--set {key}={text}: accepted values are {', '.join(map(str, allowed))}")
+        return text
+    if origin in (tuple, list):
+        (inner, *_) = typing.get_args(tp) or (str,)
+        parts = [p for p in text.strip("()[]").split(",") if p.strip()]
+        vals = [_convert(p.strip(), inner, key) for p in parts]
+        return tuple(vals) if origin is tuple else vals
+    try:
+        if tp is bool:
+            low = text.lower()
+            if low in ("1", "true", "yes", "on"):
+                return True
+            if low in ("0", "false", "no", "off"):
+                return False
+            raise ValueError
+        if tp is int:
+            return int(text)
+        if tp is float:
+            return float(text)
+        if tp is str:
+            return text
+    except ValueError:
+        raise UserError(f"--set {key}={text}: expected a value of type {tp.__name__}") from None
+    raise UserError(f"--set {key}: fields of type {tp} cannot be set from the command line")
+
+
+def parse_sets(items: list[str]) -> dict[str, str]:
+    """['a.b=1', 'c=x'] -> {'a.b': '1', 'c': 'x'}; a malformed item is a UserError."""
+    out = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key.strip() or not value.strip():
+            raise UserError(f"malformed --set {item!r}; expected KEY=VALUE, e.g. --set dppo.actor_lr=3e-4")
+        out[key.strip()] = value.strip()
+    return out
+
+
+def apply_overrides(cfg: Any, overrides: dict[str, Any], strict: bool = True, prefix: str = "") -> Any:
+    """Return a copy of dataclass `cfg` with fields replaced. String values are converted to the
+    field's declared type; other values must already have it. Unknown keys fail when `strict`."""
+    hints = typing.get_type_hints(type(cfg))
+    names = {f.name for f in fields(cfg)}
+    changes = {}
+    for key, value in overrides.items():
+        if key not in names:
+            if strict:
+                close = [n for n in names if n.startswith(key[:3])]
+                raise UserError(
+                    f"unknown setting {prefix}{key!r} for {type(cfg).__qualname__}; "
+                    f"accepted: {', '.join(sorted(names))}" + (f" (did you mean {close[0]!r}?)" if close else "")
+                )
+            continue
+        changes[key] = _convert(value, hints[key], prefix + key) if isinstance(value, str) else value
+    return replace(cfg, **changes)
+
+
+def to_dict(cfg: Any) -> dict[str, Any]:
+    return dataclasses.asdict(cfg) if is_dataclass(cfg) else dict(cfg)
+
+
+def stable_hash(obj: Any, n: int = 12) -> str:
+    """Content hash of a JSON-able object (dataclasses included), independent of key order."""
+    if is_dataclass(obj):
+        obj = dataclasses.asdict(obj)
+    text = json.dumps(obj, sort_keys=True, default=str, separators=(",", ":"))
+    return hashlib.sha256(text.encode()).hexdigest()[:n]

@@ -1,0 +1,113 @@
+"""Demonstration episodes (Minari-like fields), their on-disk cache, normalization and chunking."""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+
+@dataclass
+class Episode:
+    observations: np.ndarray  # (T, obs_dim): the observation before each action
+    actions: np.ndarray  # (T, act_dim)
+    rewards: np.ndarray  # (T,)
+    terminated: bool
+    success: bool
+
+    def __len__(self) -> int:
+        return len(self.actions)
+
+
+def cache_dir() -> Path:
+    """Demos and checkpoints live outside the repository: $DIFFRL_BENCH_CACHE or ~/.cache/diffrl-bench."""
+    root = os.environ.get("DIFFRL_BENCH_CACHE") or os.path.join(os.path.expanduser("~"), ".cache", "diffrl-bench")
+    return Path(root)
+
+
+def save_episodes(path: Path, episodes: list[Episode], provenance: dict) -> None:
+    """One .npz with concatenated arrays and episode lengths, plus a JSON provenance file; atomic."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    lengths = np.array([len(e) for e in episodes], dtype=np.int64)
+    tmp = path.with_suffix(".tmp.npz")
+    np.savez(
+        tmp,
+        observations=np.concatenate([e.observations for e in episodes]),
+        actions=np.concatenate([e.actions for e in episodes]),
+        rewards=np.concatenate([e.rewards for e in episodes]),
+        lengths=lengths,
+        terminated=np.array([e.terminated for e in episodes]),
+        success=np.array([e.success for e in episodes]),
+    )
+    path.with_suffix(".json").write_text(json.dumps(provenance, indent=2, sort_keys=True, default=str))
+    os.replace(tmp, path)
+
+
+def load_episodes(path: Path) -> list[Episode]:
+    with np.load(path) as z:
+        ends = np.cumsum(z["lengths"])
+        starts = ends - z["lengths"]
+        return [
+            Episode(z["observations"][s:e], z["actions"][s:e], z["rewards"][s:e], bool(t), bool(ok))
+            for s, e, t, ok in zip(starts, ends, z["terminated"], z["success"])
+        ]
+
+
+def demo_quality(episodes: list[Episode]) -> dict[str, float]:
+    returns = np.array([e.rewards.sum() for e in episodes])
+    return {
+        "episodes": len(episodes),
+        "transitions": int(sum(len(e) for e in episodes)),
+        "return_mean": float(returns.mean()),
+        "success_rate": float(np.mean([e.success for e in episodes])),
+    }
+
+
+class Normalizer(torch.nn.Module):
+    """Affine maps of observations and actions to [-1, 1] from demo (or spec) min/max."""
+
+    def __init__(self, obs_low, obs_high, act_low, act_high):
+        super().__init__()
+        for name, v in [("obs_low", obs_low), ("obs_high", obs_high), ("act_low", act_low), ("act_high", act_high)]:
+            self.register_buffer(name, torch.as_tensor(np.asarray(v), dtype=torch.float32))
+
+    @staticmethod
+    def from_episodes(episodes: list[Episode]) -> Normalizer:
+        obs = np.concatenate([e.observations for e in episodes])
+        act = np.concatenate([e.actions for e in episodes])
+        return Normalizer(obs.min(0), obs.max(0), act.min(0), act.max(0))
+
+    @staticmethod
+    def from_bounds(obs_low, obs_high, act_dim: int) -> Normalizer:
+        return Normalizer(obs_low, obs_high, -np.ones(act_dim), np.ones(act_dim))
+
+    @staticmethod
+    def _fwd(x, lo, hi):
+        return 2 * (x - lo) / torch.clamp(hi - lo, min=1e-6) - 1
+
+    def obs(self, x: torch.Tensor) -> torch.Tensor:
+        return self._fwd(x, self.obs_low, self.obs_high)
+
+    def act(self, x: torch.Tensor) -> torch.Tensor:
+        return self._fwd(x, self.act_low, self.act_high)
+
+    def unact(self, a: torch.Tensor) -> torch.Tensor:
+        """Normalized actions (clamped to [-1, 1]) back to env units."""
+        span = self.act_high - self.act_low
+        return (torch.clamp(a, -1.0, 1.0) + 1) / 2 * span + self.act_low
+
+
+def chunk_dataset(episodes: list[Episode], horizon_steps: int) -> tuple[np.ndarray, np.ndarray]:
+    """(obs, action chunks) pairs: obs (N, obs_dim), chunks (N, Ta, act_dim). Chunks never cross an
+    episode end; the last chunks of an episode are padded by repeating its final action."""
+    obs, chunks = [], []
+    for e in episodes:
+        T = len(e)
+        idx = np.minimum(np.arange(T)[:, None] + np.arange(horizon_steps)[None], T - 1)  # (T, Ta)
+        obs.append(e.observations)
+        chunks.append(e.actions[idx])
+    return np.concatenate(obs).astype(np.float32), np.concatenate(chunks).astype(np.float32)

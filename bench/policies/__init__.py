@@ -1,0 +1,1 @@
+"""Shared policy code: networks, the diffusion policy with its samplers, the Gaussian policy."""

@@ -1,0 +1,203 @@
+"""Diffusion policy: cosine schedule, eps-prediction, samplers with per-step Gaussian log-probs.
+
+A sampler is a sequence of S transitions x_{t_j} -> x_{t_{j+1}} over timesteps t_0 = K-1 > ... >
+t_S = -1 (clean). Every transition is Gaussian, N(mean_theta, std_j^2), so one pass records the chain
+of S + 1 latents and each step's log-prob, and any stored transition can be re-scored in a batch
+under current parameters (`step_logprob`). Step kinds: `ddpm` (ancestral posterior), `ddim` (eta,
+step skipping), `sde` (VP-SDE Euler-Maruyama), `ode` (= ddim with eta 0).
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+import torch
+from torch import nn
+
+from bench.policies.nets import DenoiserMLP
+
+Kind = Literal["ddpm", "ddim", "sde", "ode"]
+
+
+def cosine_betas(K: int, s: float = 0.008) -> np.ndarray:
+    """(K,) betas of the cosine schedule (Nichol & Dhariwal), clipped at 0.999, in float64."""
+    x = np.linspace(0, K, K + 1)
+    ab = np.cos(((x / K) + s) / (1 + s) * math.pi / 2) ** 2
+    return np.clip(1 - ab[1:] / ab[:-1], 0, 0.999)
+
+
+def predict_x0(x, eps, ab_t, clamp: bool = True):
+    x0 = (x - torch.sqrt(1 - ab_t) * eps) / torch.sqrt(ab_t)
+    return x0.clamp(-1, 1) if clamp else x0
+
+
+def ddpm_step(x, eps, ab_t, ab_prev, clamp: bool = True):
+    """DDPM posterior q(x_{t-1} | x_t, x0_hat): returns (mean, std). ab_* broadcast against x."""
+    x0 = predict_x0(x, eps, ab_t, clamp)
+    beta = 1 - ab_t / ab_prev
+    mean = (beta * torch.sqrt(ab_prev) * x0 + (1 - ab_prev) * torch.sqrt(1 - beta) * x) / (1 - ab_t)
+    var = beta * (1 - ab_prev) / (1 - ab_t)
+    return mean, torch.sqrt(torch.clamp(var, min=1e-20))
+
+
+def ddim_step(x, eps, ab_t, ab_prev, eta, clamp: bool = True):
+    """DDIM with eta (0 = ODE): returns (mean, std)."""
+    x0 = predict_x0(x, eps, ab_t, clamp)
+    std = eta * torch.sqrt((1 - ab_prev) / (1 - ab_t) * (1 - ab_t / ab_prev))
+    mean = torch.sqrt(ab_prev) * x0 + torch.sqrt(torch.clamp(1 - ab_prev - std**2, min=0)) * eps
+    return mean, std
+
+
+def sde_step(x, eps, ab_t, ab_prev):
+    """Reverse VP-SDE, one Euler-Maruyama step of size beta_eff = 1 - ab_t/ab_prev: (mean, std)."""
+    beta = 1 - ab_t / ab_prev
+    score = -eps / torch.sqrt(1 - ab_t)
+    return x + 0.5 * beta * x + beta * score, torch.sqrt(beta)
+
+
+@dataclass(frozen=True)
+class SamplerConfig:
+    kind: Kind = "ddpm"
+    steps: int | None = None  # sampler steps S; None = K (ddpm needs S = K)
+    eta: float = 1.0  # ddim only
+    min_sampling_std: float = 0.1  # std floor of stochastic steps in fine-tuning rollouts
+    min_logprob_std: float = 0.1  # std floor used in log-probs
+    noise_clip: float = 3.0
+    logprob_clip: tuple[float, float] = (-5.0, 2.0)  # per element
+    logprob_reduce: Literal["mean", "sum"] = "mean"  # over (act_steps x act_dim)
+
+
+@dataclass
+class Chain:
+    """One sampling pass over B observations. S sampler steps."""
+
+    actions: torch.Tensor  # (B, Ta, Da) = chain[:, -1], clamped to [-1, 1]
+    chain: torch.Tensor  # (B, S + 1, Ta, Da) latents x_{t_0} .. x_{t_S}
+    logprob: torch.Tensor | None  # (B, S) per-step log-probs (reduced), None in eval mode
+    timesteps: torch.Tensor  # (S + 1,) long, t_S = -1
+
+
+@dataclass(frozen=True)
+class DiffusionConfig:
+    denoising_steps: int = 20  # K
+    denoiser_dims: tuple[int, ...] = (512, 512, 512)
+    time_dim: int = 16
+    activation: str = "relu"
+    residual: bool = True
+    clamp_x0: bool = True
+
+
+class DiffusionPolicy(nn.Module):
+    def __init__(self, cfg: DiffusionConfig, obs_dim: int, act_dim: int, horizon_steps: int, act_steps: int):
+        super().__init__()
+        self.cfg, self.act_steps = cfg, act_steps
+        self.net = DenoiserMLP(obs_dim, horizon_steps, act_dim, cfg.denoiser_dims, cfg.time_dim,
+                               cfg.activation, cfg.residual)
+        ab = np.cumprod(1 - cosine_betas(cfg.denoising_steps))
+        self.register_buffer("alphas_cumprod", torch.tensor(np.append(ab, 1.0), dtype=torch.float32))
+        self.shape = (horizon_steps, act_dim)
+        self.nfe = 0  # denoiser forward passes, per sample
+
+    @property
+    def K(self) -> int:
+        return self.cfg.denoising_steps
+
+    def timesteps(self, sc: SamplerConfig) -> torch.Tensor:
+        """(S + 1,) descending timesteps ending at -1 (index -1 of alphas_cumprod is 1.0)."""
+        S = sc.steps or self.K
+        if sc.kind == "ddpm" and S != self.K:
+            raise ValueError("ddpm sampling cannot skip steps; use kind='ddim'")
+        ts = np.round(np.linspace(self.K - 1, -1, S + 1)).astype(np.int64) if S != self.K else np.arange(self.K - 1, -2, -1)
+        return torch.as_tensor(ts)
+
+    def eps(self, x, t, obs, net: nn.Module | None = None) -> torch.Tensor:
+        self.nfe += x.shape[0]
+        return (net or self.net)(x, t, obs)
+
+    def step_dist(self, x, t, t_prev, obs, sc: SamplerConfig, stochastic: torch.Tensor | bool = True,
+                  net: nn.Module | None = None):
+        """Mean and natural std of p(x_{t_prev} | x_t, s). x (B, Ta, Da); t, t_prev (B,) long."""
+        eps = self.eps(x, t, obs, net)
+        ab_t = self.alphas_cumprod[t].view(-1, 1, 1)
+        ab_prev = self.alphas_cumprod[t_prev].view(-1, 1, 1)
+        if sc.kind == "ddpm":
+            mean, std = ddpm_step(x, eps, ab_t, ab_prev, self.cfg.clamp_x0)
+            det_mean, _ = mean, std
+        elif sc.kind == "sde":
+            mean, std = sde_step(x, eps, ab_t, ab_prev)
+            det_mean, _ = ddim_step(x, eps, ab_t, ab_prev, 0.0, self.cfg.clamp_x0)
+        else:
+            eta = 0.0 if sc.kind == "ode" else sc.eta
+            mean, std = ddim_step(x, eps, ab_t, ab_prev, eta, self.cfg.clamp_x0)
+            det_mean, _ = ddim_step(x, eps, ab_t, ab_prev, 0.0, self.cfg.clamp_x0)
+        stoch = torch.as_tensor(stochastic, device=x.device).view(-1, 1, 1) if not isinstance(stochastic, bool) else stochastic
+        if stoch is not True:
+            mean = torch.where(torch.as_tensor(stoch), mean, det_mean)
+            std = torch.where(torch.as_tensor(stoch), std, torch.zeros_like(std))
+        return mean, std.expand_as(mean)
+
+    def gaussian_logprob(self, x_next, mean, std, sc: SamplerConfig) -> torch.Tensor:
+        """Reduced log N(x_next; mean, max(std, floor)^2) over executed steps: (B,)."""
+        std = torch.clamp(std, min=sc.min_logprob_std)
+        lp = -((x_next - mean) ** 2) / (2 * std**2) - torch.log(std) - 0.5 * math.log(2 * math.pi)
+        lp = lp.clamp(*sc.logprob_clip)[:, : self.act_steps]
+        return lp.mean(dim=(1, 2)) if sc.logprob_reduce == "mean" else lp.sum(dim=(1, 2))
+
+    def sample(self, obs, sc: SamplerConfig, train: bool = True, generator: torch.Generator | None = None,
+               stochastic_mask: np.ndarray | None = None, init_noise: torch.Tensor | None = None,
+               frozen: nn.Module | None = None, n_frozen: int = 0, record_logprob: bool = True) -> Chain:
+        """Sample action chunks for obs (B, obs_dim), batched over B.
+
+        train=True: fine-tuning rollout (std floored at min_sampling_std on stochastic steps, per-step
+        log-probs recorded). train=False: evaluation (std floor 1e-3, no noise at the last step).
+        stochastic_mask (S,) bool: steps with False are deterministic (mean only, std 0).
+        frozen/n_frozen: the first n_frozen steps run `frozen` (DPPO's frozen pretrained copy).
+        """
+        ts = self.timesteps(sc).to(obs.device)
+        S, B = len(ts) - 1, obs.shape[0]
+        x = init_noise if init_noise is not None else torch.randn(B, *self.shape, generator=generator)
+        chain, logps = [x], []
+        for j in range(S):
+            stoch = True if stochastic_mask is None else bool(stochastic_mask[j])
+            t = ts[j].expand(B)
+            mean, std = self.step_dist(x, t, ts[j + 1].expand(B), obs, sc, stoch, frozen if j < n_frozen else None)
+            if train and stoch:
+                std = torch.clamp(std, min=sc.min_sampling_std)
+            elif not train:
+                std = torch.zeros_like(std) if j == S - 1 else torch.clamp(std, min=1e-3) * float(stoch)
+            z = torch.randn(x.shape, generator=generator).clamp(-sc.noise_clip, sc.noise_clip)
+            x_next = mean + std * z
+            if train and record_logprob:
+                logps.append(self.gaussian_logprob(x_next, mean, std, sc) if stoch else torch.zeros(B))
+            x = x_next
+            chain.append(x)
+        chain_t = torch.stack(chain, 1)
+        chain_t[:, -1] = chain_t[:, -1].clamp(-1, 1)
+        return Chain(chain_t[:, -1], chain_t, torch.stack(logps, 1) if logps else None, ts)
+
+    def step_logprob(self, obs, x, x_next, j, sc: SamplerConfig, net: nn.Module | None = None):
+        """Re-score stored transitions under current parameters. obs (B, obs_dim); x, x_next
+        (B, Ta, Da); j (B,) sampler-step indices -> (logprob (B,), mean (B, Ta, Da), std)."""
+        ts = self.timesteps(sc).to(obs.device)
+        mean, std = self.step_dist(x, ts[j], ts[j + 1], obs, sc, True, net)
+        std_s = torch.clamp(std, min=sc.min_sampling_std)
+        return self.gaussian_logprob(x_next, mean, std_s, sc), mean, std_s
+
+    def bc_loss(self, obs, a0, generator: torch.Generator | None = None) -> torch.Tensor:
+        """Denoising loss MSE(eps, eps_theta(sqrt(ab) a0 + sqrt(1 - ab) eps, k, s)), k uniform."""
+        B = a0.shape[0]
+        k = torch.randint(0, self.K, (B,), generator=generator)
+        noise = torch.randn(a0.shape, generator=generator)
+        ab = self.alphas_cumprod[k].view(-1, 1, 1)
+        xk = torch.sqrt(ab) * a0 + torch.sqrt(1 - ab) * noise
+        return ((self.eps(xk, k, obs) - noise) ** 2).mean()
+
+    def frozen_copy(self) -> nn.Module:
+        net = copy.deepcopy(self.net).eval()
+        for p in net.parameters():
+            p.requires_grad_(False)
+        return net

@@ -1,0 +1,64 @@
+"""Gaussian policy over action chunks: MLP mean (tanh), state-independent learnable std."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+from bench.policies.nets import mlp
+
+
+@dataclass(frozen=True)
+class GaussianConfig:
+    actor_dims: tuple[int, ...] = (512, 512, 512)
+    actor_activation: str = "mish"
+    std_init: float = 0.1
+    std_min: float = 0.01
+    std_max: float = 0.2
+    logprob_clip: tuple[float, float] = (-5.0, 2.0)  # per element, as DPPO's Gaussian baseline
+
+
+class GaussianPolicy(nn.Module):
+    def __init__(self, cfg: GaussianConfig, obs_dim: int, act_dim: int, horizon_steps: int, act_steps: int):
+        super().__init__()
+        self.cfg, self.act_steps, self.shape = cfg, act_steps, (horizon_steps, act_dim)
+        self.net = mlp(obs_dim, cfg.actor_dims, horizon_steps * act_dim, cfg.actor_activation)
+        self.log_std = nn.Parameter(torch.full((horizon_steps, act_dim), math.log(cfg.std_init)))
+        self.nfe = 0  # actor forward passes, per sample
+
+    def set_std_range(self, std_init: float, std_min: float, std_max: float) -> None:
+        """Fine-tuning may use another std range than BC (e.g. from scratch)."""
+        self.cfg = GaussianConfig(**{**self.cfg.__dict__, "std_min": std_min, "std_max": std_max})
+        with torch.no_grad():
+            self.log_std.fill_(math.log(std_init))
+
+    def mean(self, obs: torch.Tensor) -> torch.Tensor:
+        """obs (B, obs_dim) -> mean chunk (B, Ta, Da) in [-1, 1]."""
+        self.nfe += obs.shape[0]
+        return torch.tanh(self.net(obs)).view(-1, *self.shape)
+
+    def std(self) -> torch.Tensor:
+        return self.log_std.exp().clamp(self.cfg.std_min, self.cfg.std_max)
+
+    def logprob(self, mean: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """Mean over executed (act_steps x Da) elements of clamped per-element log-probs: (B,)."""
+        std = self.std()
+        lp = -((actions - mean) ** 2) / (2 * std**2) - torch.log(std) - 0.5 * math.log(2 * math.pi)
+        return lp.clamp(*self.cfg.logprob_clip)[:, : self.act_steps].mean(dim=(1, 2))
+
+    def entropy(self) -> torch.Tensor:
+        return (0.5 + 0.5 * math.log(2 * math.pi) + torch.log(self.std()))[: self.act_steps].mean()
+
+    def sample(self, obs, generator: torch.Generator | None = None, deterministic: bool = False):
+        """-> (actions (B, Ta, Da), logprob (B,))."""
+        mean = self.mean(obs)
+        if deterministic:
+            return mean, torch.zeros(obs.shape[0])
+        a = mean + self.std() * torch.randn(mean.shape, generator=generator)
+        return a, self.logprob(mean, a)
+
+    def bc_loss(self, obs, a0, generator=None) -> torch.Tensor:
+        return ((self.mean(obs) - a0) ** 2).mean()

@@ -1,0 +1,41 @@
+"""PPO pieces shared by Gaussian PPO, DPPO and NCDPO: GAE targets over a StepBatch, clipped losses."""
+
+from __future__ import annotations
+
+import torch
+
+from bench.advantage import RunningReturnStd, gae
+from bench.rollout import StepBatch
+
+
+@torch.no_grad()
+def gae_targets(batch: StepBatch, critic: torch.nn.Module, gamma: float, lam: float,
+                scaler: RunningReturnStd | None = None):
+    """-> (advantages (T, N), returns (T, N), values (T, N)). Truncated steps bootstrap from
+    V(final_obs); the step after the batch bootstraps from V(next_obs)."""
+    T, N = batch.rewards.shape
+    rewards = batch.rewards
+    ended = batch.terminated | batch.truncated
+    if scaler is not None:
+        rewards = torch.as_tensor(scaler(rewards.numpy(), ended.numpy()), dtype=torch.float32)
+    values = critic(batch.obs.flatten(0, 1)).view(T, N)
+    v_final = critic(batch.final_obs.flatten(0, 1)).view(T, N)
+    v_next = torch.cat([values[1:], critic(batch.next_obs)[None]], 0)
+    next_values = torch.where(ended, v_final, v_next)
+    adv, ret = gae(rewards, values, next_values, batch.terminated, ended, gamma, lam)
+    return adv, ret, values
+
+
+def clipped_policy_loss(new_logp, old_logp, adv, clip):
+    """PPO clip. `clip` a float or a tensor broadcast with adv. -> (loss, approx_kl, clipfrac)."""
+    log_ratio = new_logp - old_logp
+    ratio = log_ratio.exp()
+    loss = torch.max(-adv * ratio, -adv * torch.clamp(ratio, 1 - clip, 1 + clip)).mean()
+    with torch.no_grad():
+        approx_kl = ((ratio - 1) - log_ratio).mean()
+        clipfrac = ((ratio - 1).abs() > clip).float().mean()
+    return loss, approx_kl, clipfrac
+
+
+def normalize(x: torch.Tensor) -> torch.Tensor:
+    return (x - x.mean()) / (x.std() + 1e-8) if x.numel() > 1 else x

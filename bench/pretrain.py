@@ -1,0 +1,140 @@
+"""Behaviour cloning, cached by content hash and shared by every method that needs the same policy.
+
+Cache layout (outside the repository, see bench.data.cache_dir):
+  demos/<suite>/<task>/<hash>.npz (+ .json provenance), policies/<suite>/<task>/<hash>.pt
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import os
+from dataclasses import asdict, dataclass, fields
+from typing import Any
+
+import numpy as np
+import torch
+
+from bench.config import apply_overrides, stable_hash
+from bench.data import Normalizer, cache_dir, chunk_dataset, demo_quality, load_episodes, save_episodes
+from bench.policies.diffusion import DiffusionConfig, DiffusionPolicy
+from bench.policies.gaussian import GaussianConfig, GaussianPolicy
+from bench.seeding import derive_seed
+
+
+@dataclass(frozen=True)
+class PretrainConfig:
+    lr: float = 1e-3  # AdamW, cosine decay to lr_min
+    lr_min: float = 1e-4
+    batch_size: int = 128
+    weight_decay: float = 1e-6
+    ema: float = 0.995
+    holdout: float = 0.1  # fraction of demo episodes kept out to report held-out loss
+
+
+@dataclass(frozen=True)
+class PolicySettings:
+    """Everything that shapes a pretrained policy; suites and `--set policy.x=v` override fields."""
+
+    diffusion: DiffusionConfig = DiffusionConfig()
+    gaussian: GaussianConfig = GaussianConfig()
+    pretrain: PretrainConfig = PretrainConfig()
+
+    def with_overrides(self, overrides: dict[str, Any]) -> PolicySettings:
+        parts = {}
+        for f in fields(self):
+            sub = getattr(self, f.name)
+            mine = {k: v for k, v in overrides.items() if k in {g.name for g in fields(sub)}}
+            parts[f.name] = apply_overrides(sub, mine, prefix="policy.")
+        known = {g.name for f in fields(self) for g in fields(getattr(self, f.name))}
+        unknown = sorted(set(overrides) - known)
+        if unknown:
+            from bench.errors import UserError
+
+            raise UserError(f"unknown policy setting {unknown[0]!r}; accepted: {', '.join(sorted(known))}")
+        return PolicySettings(**parts)
+
+
+def build_policy(family: str, settings: PolicySettings, spec) -> torch.nn.Module:
+    dims = (spec.obs_dim, spec.act_dim, spec.horizon_steps, spec.act_steps)
+    if family == "diffusion":
+        return DiffusionPolicy(settings.diffusion, *dims)
+    return GaussianPolicy(settings.gaussian, *dims)
+
+
+def get_demos(suite, task: str, n_episodes: int):
+    """Demos for (suite, task), deterministic and shared by every seed and method; cached."""
+    seed = derive_seed(suite.name, task, "demos")
+    prov = {"suite": suite.name, "task": task, "episodes": n_episodes, "seed": seed, **suite.demo_provenance(task)}
+    key = stable_hash(prov)
+    path = cache_dir() / "demos" / suite.name / task / f"{key}.npz"
+    if not path.exists():
+        episodes = suite.demos(task, n_episodes, seed)
+        save_episodes(path, episodes, {**prov, "quality": demo_quality(episodes)})
+    return load_episodes(path), key
+
+
+def pretrain(suite, task: str, spec, family: str, settings: PolicySettings, steps: int, n_demos: int,
+             seed: int) -> tuple[torch.nn.Module, Normalizer, dict]:
+    """BC-pretrained policy (EMA weights) and its normalizer; loaded from cache when present."""
+    episodes, demo_key = get_demos(suite, task, n_demos)
+    key_obj = {"suite": suite.name, "task": task, "demos": demo_key, "family": family, "steps": steps,
+               "seed": seed, "spec": asdict(spec), "settings": asdict(settings)}
+    key = stable_hash(key_obj)
+    path = cache_dir() / "policies" / suite.name / task / f"{family}-{key}.pt"
+    policy = build_policy(family, settings, spec)
+    normalizer = Normalizer.from_episodes(episodes)
+    if path.exists():
+        blob = torch.load(path, weights_only=False)
+        policy.load_state_dict(blob["policy"])
+        normalizer.load_state_dict(blob["normalizer"])
+        return policy, normalizer, blob["info"]
+    info = _fit(policy, normalizer, episodes, spec, settings.pretrain, steps, seed)
+    info.update(cache_key=key, demo_key=demo_key, demo_quality=demo_quality(episodes))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(f".tmp{os.getpid()}")
+    torch.save({"policy": policy.state_dict(), "normalizer": normalizer.state_dict(), "info": info}, tmp)
+    os.replace(tmp, path)
+    return policy, normalizer, info
+
+
+def _fit(policy, normalizer, episodes, spec, cfg: PretrainConfig, steps: int, seed: int) -> dict:
+    gen = torch.Generator().manual_seed(seed)
+    n_hold = int(len(episodes) * cfg.holdout)
+    order = np.random.default_rng(seed).permutation(len(episodes))
+    train_eps = [episodes[i] for i in order[n_hold:]]
+    hold_eps = [episodes[i] for i in order[:n_hold]]
+    obs, chunks = _to_tensors(train_eps, spec, normalizer)
+    opt = torch.optim.AdamW(policy.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    ema = copy.deepcopy(policy)
+    policy.train()
+    for step in range(steps):
+        lr = cfg.lr_min + 0.5 * (cfg.lr - cfg.lr_min) * (1 + math.cos(math.pi * step / max(steps, 1)))
+        for g in opt.param_groups:
+            g["lr"] = lr
+        idx = torch.randint(0, len(obs), (min(cfg.batch_size, len(obs)),), generator=gen)
+        loss = policy.bc_loss(obs[idx], chunks[idx], gen)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        with torch.no_grad():
+            for pe, p in zip(ema.parameters(), policy.parameters()):
+                pe.lerp_(p, 1 - cfg.ema)
+    policy.load_state_dict(ema.state_dict())
+    policy.nfe = 0
+    info = {"bc_steps": steps, "train_loss": float(_eval_loss(policy, obs, chunks, seed))}
+    if hold_eps:
+        info["heldout_loss"] = float(_eval_loss(policy, *_to_tensors(hold_eps, spec, normalizer), seed))
+    policy.nfe = 0
+    return info
+
+
+def _to_tensors(episodes, spec, normalizer):
+    obs, chunks = chunk_dataset(episodes, spec.horizon_steps)
+    return normalizer.obs(torch.as_tensor(obs)), normalizer.act(torch.as_tensor(chunks))
+
+
+@torch.no_grad()
+def _eval_loss(policy, obs, chunks, seed: int, n_rep: int = 4) -> float:
+    gen = torch.Generator().manual_seed(seed + 1)
+    return float(np.mean([policy.bc_loss(obs, chunks, gen).item() for _ in range(n_rep)]))

@@ -1,0 +1,118 @@
+"""The results table: one Parquet file per results directory, one row per (trial, evaluation point),
+plus one row per failed trial. Written atomically by the driver; a lock keeps two runs apart."""
+
+from __future__ import annotations
+
+import fcntl
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+import pandas as pd
+
+from bench import RESULTS_SCHEMA_VERSION
+from bench.errors import UserError
+
+RESULTS_FILE = "results.parquet"
+KEY = ["suite", "task", "method", "seed", "budget", "config_hash"]
+COLUMNS = KEY + [
+    "trial_id", "status", "eval_index", "iteration", "env_steps", "wall_s", "nfe", "grad_steps", "episodes_seen",
+    "return_mean", "return_std", "success_rate", "normalized_score", "eval_episodes", "metrics",
+    "error", "config", "meta", "schema_version", "finished_at",
+]
+
+
+def trial_id(key: dict[str, Any]) -> str:
+    return "/".join(str(key[k]) for k in KEY)
+
+
+def records_to_frame(result: dict[str, Any], chash: str, finished_at: str) -> pd.DataFrame:
+    """A run_trial() result -> rows with the COLUMNS schema."""
+    s = result["spec"]
+    key = {"suite": s.suite, "task": s.task, "method": s.method, "seed": s.seed, "budget": s.budget,
+           "config_hash": chash}
+    meta = dict(result["meta"])
+    config = json.dumps(meta.pop("config", {}), sort_keys=True, default=str)
+    base = {**key, "trial_id": trial_id(key), "status": result["status"], "error": result["error"],
+            "config": config, "meta": json.dumps(meta, sort_keys=True, default=str),
+            "schema_version": RESULTS_SCHEMA_VERSION, "finished_at": finished_at}
+    rows = [{**base, **{k: v for k, v in r.items() if k != "metrics"}, "metrics": json.dumps(r["metrics"], sort_keys=True)}
+            for r in result["records"]]
+    if not rows:
+        rows = [{**base, "eval_index": -1, "wall_s": result.get("wall_s", float("nan")), "metrics": "{}"}]
+    return pd.DataFrame(rows).reindex(columns=COLUMNS)
+
+
+def load(results_dir: Path) -> pd.DataFrame:
+    """The table, or an empty one. A corrupt file or another schema version is a UserError."""
+    path = Path(results_dir) / RESULTS_FILE
+    if not path.exists():
+        return pd.DataFrame(columns=COLUMNS)
+    try:
+        df = pd.read_parquet(path)
+    except Exception as exc:
+        raise UserError(f"cannot read {path} ({type(exc).__name__}); it is corrupt or truncated: move it away "
+                        "to start fresh, or restore it from a backup") from None
+    versions = set(df["schema_version"].dropna().astype(int)) if "schema_version" in df else {None}
+    if versions - {RESULTS_SCHEMA_VERSION}:
+        raise UserError(f"{path} has results schema version {sorted(versions, key=str)}; this bench reads version "
+                        f"{RESULTS_SCHEMA_VERSION}: use a new --results directory")
+    return df
+
+
+def completed_ids(df: pd.DataFrame) -> set[str]:
+    return set(df.loc[df["status"] == "ok", "trial_id"])
+
+
+def merge(df: pd.DataFrame, new: pd.DataFrame) -> pd.DataFrame:
+    """Replace any earlier rows of the new trials (e.g. a failed attempt), keep a canonical order."""
+    keep = df[~df["trial_id"].isin(set(new["trial_id"]))]
+    parts = [p for p in (keep, new) if len(p)]
+    out = pd.concat(parts, ignore_index=True) if parts else new
+    return out.sort_values(["trial_id", "eval_index"], kind="stable").reset_index(drop=True)
+
+
+def write(results_dir: Path, df: pd.DataFrame) -> None:
+    """Atomic: write a temporary file beside the table, fsync, rename over it."""
+    path = Path(results_dir) / RESULTS_FILE
+    tmp = path.with_name(f".{RESULTS_FILE}.{os.getpid()}.tmp")
+    df.to_parquet(tmp, index=False)
+    with open(tmp, "rb") as fh:
+        os.fsync(fh.fileno())
+    os.replace(tmp, path)
+
+
+class ResultsLock:
+    """Exclusive advisory lock on a results directory for the lifetime of a `bench run`."""
+
+    def __init__(self, results_dir: Path):
+        self.path = Path(results_dir) / ".lock"
+        self.fh = None
+
+    def __enter__(self):
+        self.fh = open(self.path, "w")
+        try:
+            fcntl.flock(self.fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            self.fh.close()
+            raise UserError(f"another bench run is writing to {self.path.parent}; wait for it to finish or use "
+                            "another --results directory") from None
+        return self
+
+    def __exit__(self, *exc):
+        fcntl.flock(self.fh, fcntl.LOCK_UN)
+        self.fh.close()
+
+
+def check_writable(results_dir: Path) -> None:
+    """Create the directory if needed and prove it is writable, without touching existing results."""
+    results_dir = Path(results_dir)
+    try:
+        results_dir.mkdir(parents=True, exist_ok=True)
+        probe = results_dir / f".probe.{os.getpid()}"
+        probe.write_text("")
+        probe.unlink()
+    except OSError as exc:
+        raise UserError(f"results directory {results_dir} is not writable ({exc.strerror}); "
+                        "pass a writable --results DIR") from None

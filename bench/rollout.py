@@ -1,0 +1,145 @@
+"""Collection: continuing step rollouts (PPO-style), whole episodes from given states (groups,
+evaluation). Policies see normalized observations and emit normalized action chunks; these helpers
+convert at the env boundary and keep the trial's counters."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from bench.data import Normalizer
+from suites.base import ChunkVecEnv
+
+# policy_fn(obs (N, obs_dim) normalized) -> (action chunks (N, Ta, Da) normalized, extras {name: (N, ...)})
+PolicyFn = Callable[[torch.Tensor], tuple[torch.Tensor, dict[str, torch.Tensor]]]
+
+
+@dataclass
+class Counters:
+    env_steps: int = 0
+    grad_steps: int = 0
+    episodes: int = 0
+
+
+@dataclass
+class StepBatch:
+    """T chunk steps from N envs. Observations normalized."""
+
+    obs: torch.Tensor  # (T, N, obs_dim)
+    rewards: torch.Tensor  # (T, N)
+    terminated: torch.Tensor  # (T, N) bool
+    truncated: torch.Tensor  # (T, N) bool
+    final_obs: torch.Tensor  # (T, N, obs_dim): observation after the chunk, before any reset
+    next_obs: torch.Tensor  # (N, obs_dim) observation after the last step
+    extras: dict[str, torch.Tensor]  # (T, N, ...)
+    episode_returns: list[float] = field(default_factory=list)  # episodes that ended in this batch
+    episode_successes: list[bool] = field(default_factory=list)
+
+
+def _act(env: ChunkVecEnv, normalizer: Normalizer, chunks: torch.Tensor):
+    a = normalizer.unact(chunks[:, : env.spec.act_steps]).double().numpy()
+    return env.step_chunk(a)
+
+
+class StepCollector:
+    """Continuing rollouts over one vector env: episodes carry over between iterations."""
+
+    def __init__(self, env: ChunkVecEnv, normalizer: Normalizer, counters: Counters):
+        self.env, self.normalizer, self.counters = env, normalizer, counters
+        self.obs = self._norm(env.reset())
+        self._ret = np.zeros(env.num_envs)
+        self._succ = np.zeros(env.num_envs, bool)
+
+    def _norm(self, obs: np.ndarray) -> torch.Tensor:
+        return self.normalizer.obs(torch.as_tensor(obs, dtype=torch.float32))
+
+    @torch.inference_mode()
+    def collect(self, policy_fn: PolicyFn, n_steps: int) -> StepBatch:
+        obs_l, rew, term, trunc, fin, extras_l = [], [], [], [], [], []
+        returns, successes = [], []
+        for _ in range(n_steps):
+            chunks, extras = policy_fn(self.obs)
+            res = _act(self.env, self.normalizer, chunks)
+            self.counters.env_steps += int(res.steps.sum())
+            self._ret += res.reward
+            self._succ |= res.success
+            ended = res.terminated | res.truncated
+            for i in np.flatnonzero(ended):
+                returns.append(float(self._ret[i]))
+                successes.append(bool(self._succ[i]))
+            self._ret[ended], self._succ[ended] = 0.0, False
+            obs_l.append(self.obs)
+            rew.append(res.reward)
+            term.append(res.terminated)
+            trunc.append(res.truncated)
+            fin.append(self._norm(res.final_obs))
+            extras_l.append(extras)
+            self.obs = self._norm(res.obs)
+        self.counters.episodes += len(returns)
+        return StepBatch(
+            torch.stack(obs_l), torch.as_tensor(np.stack(rew), dtype=torch.float32),
+            torch.as_tensor(np.stack(term)), torch.as_tensor(np.stack(trunc)), torch.stack(fin), self.obs,
+            {k: torch.stack([e[k] for e in extras_l]) for k in extras_l[0]}, returns, successes,
+        )
+
+
+@dataclass
+class EpisodeBatch:
+    """One episode per env from given initial states, padded to T chunk steps."""
+
+    obs: torch.Tensor  # (T, N, obs_dim) normalized
+    mask: torch.Tensor  # (T, N) bool: step t belongs to the episode
+    rewards: torch.Tensor  # (T, N)
+    extras: dict[str, torch.Tensor]  # (T, N, ...)
+    returns: np.ndarray  # (N,)
+    successes: np.ndarray  # (N,) bool
+    lengths: np.ndarray  # (N,) chunk steps
+
+
+@torch.inference_mode()
+def collect_episodes(env: ChunkVecEnv, normalizer: Normalizer, policy_fn: PolicyFn, state_ids: np.ndarray,
+                     counters: Counters | None = None, keep: bool = True) -> EpisodeBatch:
+    """Run exactly one episode in every env, env i starting from state_ids[i]. Envs whose episode
+    ended keep stepping (autoreset) but their steps are masked out and not counted."""
+    n = env.num_envs
+    obs = normalizer.obs(torch.as_tensor(env.reset(state_ids), dtype=torch.float32))
+    alive = np.ones(n, bool)
+    returns, successes, lengths = np.zeros(n), np.zeros(n, bool), np.zeros(n, np.int64)
+    obs_l, mask_l, rew_l, extras_l = [], [], [], []
+    while alive.any():
+        chunks, extras = policy_fn(obs)
+        res = _act(env, normalizer, chunks)
+        if counters is not None:
+            counters.env_steps += int(res.steps[alive].sum())
+        returns += res.reward * alive
+        successes |= res.success & alive
+        lengths += alive
+        if keep:
+            obs_l.append(obs), mask_l.append(torch.as_tensor(alive.copy()))
+            rew_l.append(torch.as_tensor(res.reward * alive, dtype=torch.float32)), extras_l.append(extras)
+        alive &= ~(res.terminated | res.truncated)
+        obs = normalizer.obs(torch.as_tensor(res.obs, dtype=torch.float32))
+    if counters is not None:
+        counters.episodes += n
+    if not keep:
+        return EpisodeBatch(torch.empty(0), torch.empty(0), torch.empty(0), {}, returns, successes, lengths)
+    return EpisodeBatch(
+        torch.stack(obs_l), torch.stack(mask_l), torch.stack(rew_l),
+        {k: torch.stack([e[k] for e in extras_l]) for k in extras_l[0]}, returns, successes, lengths,
+    )
+
+
+def evaluate(env: ChunkVecEnv, normalizer: Normalizer, act_fn: Callable[[torch.Tensor], torch.Tensor],
+             state_ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Returns and successes of one episode from each state id, in batches of env.num_envs."""
+    rets, succ = [], []
+    for start in range(0, len(state_ids), env.num_envs):
+        ids = state_ids[start:start + env.num_envs]
+        ids = np.concatenate([ids, ids[: env.num_envs - len(ids)]]) if len(ids) < env.num_envs else ids
+        b = collect_episodes(env, normalizer, lambda o: (act_fn(o), {}), ids, keep=False)
+        k = min(env.num_envs, len(state_ids) - start)
+        rets.append(b.returns[:k]), succ.append(b.successes[:k])
+    return np.concatenate(rets), np.concatenate(succ)

@@ -1,0 +1,161 @@
+"""Crosses tasks x methods x seeds into trials and runs the missing ones, serially or on Ray.
+The driver writes every finished trial to the results table at once, so a killed sweep loses at most
+the trials in flight, and a rerun of the same command resumes."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import time
+from dataclasses import dataclass
+from datetime import datetime, timezone
+from pathlib import Path
+
+from bench import results as res
+from bench.errors import UserError
+from bench.trial import TrialSpec, config_hash, run_trial, validate_spec
+
+
+def git_revision() -> str:
+    here = Path(__file__).resolve().parent.parent
+    try:
+        out = subprocess.run(["git", "-C", str(here), "rev-parse", "--short=12", "HEAD"], capture_output=True,
+                             text=True, timeout=5)
+        dirty = subprocess.run(["git", "-C", str(here), "status", "--porcelain", "--untracked-files=no"],
+                               capture_output=True, text=True, timeout=5).stdout.strip()
+        return out.stdout.strip() + ("-dirty" if dirty else "") if out.returncode == 0 else ""
+    except (OSError, subprocess.SubprocessError):
+        return ""
+
+
+def build_grid(suite: str, tasks: list[str], methods: list[str], seeds: int, budget: str,
+               overrides: dict[str, str], threads: int = 1) -> list[TrialSpec]:
+    if seeds < 1:
+        raise UserError(f"--seeds must be a positive integer, got {seeds}")
+    grid = [TrialSpec(suite, t, m, s, budget, tuple(sorted(overrides.items())), threads)
+            for t in tasks for m in methods for s in range(seeds)]
+    for spec in grid:
+        validate_spec(spec)
+    _check_overrides_used(grid, overrides)
+    return grid
+
+
+def _check_overrides_used(grid: list[TrialSpec], overrides: dict[str, str]) -> None:
+    """An unprefixed --set key that no selected method has is a typo: fail before anything runs."""
+    from dataclasses import fields
+
+    from bench.registry import METHODS
+
+    methods = {s.method for s in grid}
+    have = {f.name for m in methods for f in fields(METHODS.get(m).Config)}
+    for key in overrides:
+        head, _, rest = key.partition(".")
+        if not rest and key not in have:
+            import difflib
+
+            close = difflib.get_close_matches(key, have, n=1)
+            raise UserError(f"--set {key}: no selected method ({', '.join(sorted(methods))}) has this setting"
+                            + (f"; did you mean {close[0]!r}?" if close else "; see `bench list --json`"))
+        if rest and head not in methods and head != "policy":
+            raise UserError(f"--set {key}: {head!r} is not a selected method; prefix with one of "
+                            f"{', '.join(sorted(methods))} or 'policy'")
+
+
+@dataclass
+class Progress:
+    total: int
+    done: int = 0
+    failed: int = 0
+    running: int = 0
+    t0: float = 0.0
+
+    def line(self, label: str, status: str, secs: float) -> str:
+        finished = self.done + self.failed
+        rate = (time.time() - self.t0) / max(finished, 1)
+        eta = rate * (self.total - finished)
+        return (f"[{finished}/{self.total} | {self.done} ok, {self.failed} failed, {self.running} running | "
+                f"ETA {eta:,.0f}s] {label} {status} ({secs:.1f}s)")
+
+
+def run_sweep(grid: list[TrialSpec], results_dir: Path, scheduler: str = "ray", workers: int | None = None,
+              ray_address: str | None = None, gpus_per_trial: float = 0.0, log=print) -> dict[str, int]:
+    results_dir = Path(results_dir).resolve()
+    res.check_writable(results_dir)
+    with res.ResultsLock(results_dir):
+        table = res.load(results_dir)
+        done_ids = res.completed_ids(table)
+        hashes = {s: config_hash(s) for s in grid}
+        todo = [s for s in grid if res.trial_id({**s.__dict__, "config_hash": hashes[s]}) not in done_ids]
+        log(f"{len(grid)} trials: {len(grid) - len(todo)} already done, {len(todo)} to run "
+            f"({scheduler}) -> {results_dir}")
+        if not todo:
+            return {"total": len(grid), "ran": 0, "failed": 0}
+        rev = git_revision()
+        prog = Progress(len(todo), t0=time.time())
+
+        def on_result(result):
+            nonlocal table
+            ok = result["status"] == "ok"
+            prog.done += ok
+            prog.failed += not ok
+            prog.running = max(prog.running - 1, 0)
+            stamp = datetime.now(timezone.utc).isoformat(timespec="seconds")
+            table = res.merge(table, res.records_to_frame(result, hashes[result["spec"]], stamp))
+            res.write(results_dir, table)
+            secs = result["records"][-1]["wall_s"] if result["records"] else result.get("wall_s", 0.0)
+            first_err = result["error"].splitlines()[0] if result["error"] else ""
+            log(prog.line(result["spec"].label, "ok" if ok else f"FAILED: {first_err}", secs))
+
+        if scheduler == "serial":
+            for spec in todo:
+                prog.running = 1
+                on_result(run_trial(spec, rev))
+        elif scheduler == "ray":
+            _run_ray(todo, rev, workers, ray_address, gpus_per_trial, on_result, prog)
+        else:
+            raise UserError(f"unknown scheduler {scheduler!r}; accepted: ray, serial")
+        return {"total": len(grid), "ran": len(todo), "failed": prog.failed}
+
+
+def _run_ray(todo, rev, workers, address, gpus, on_result, prog, max_retries: int = 2):
+    os.environ.setdefault("RAY_AUTH_MODE", "disabled")
+    os.environ.setdefault("RAY_DEDUP_LOGS", "0")
+    try:
+        import ray
+    except ImportError:
+        raise UserError("the ray scheduler needs the 'ray' package; install it or pass --scheduler serial") from None
+    started = not ray.is_initialized()
+    try:
+        if started:
+            kwargs = {"include_dashboard": False, "log_to_driver": False, "configure_logging": False}
+            if address:
+                try:
+                    ray.init(address=address, **kwargs)
+                except Exception as exc:
+                    raise UserError(f"cannot reach Ray cluster at --ray-address {address} ({type(exc).__name__}); "
+                                    "check the address or omit it to start a local instance") from None
+            else:
+                ray.init(num_cpus=workers or os.cpu_count(), **kwargs)
+        avail = ray.cluster_resources()
+        if gpus > 0 and avail.get("GPU", 0) < gpus:
+            raise UserError(f"--gpus-per-trial {gpus} requested but the Ray cluster has {avail.get('GPU', 0)} GPUs; "
+                            "use --gpus-per-trial 0 on CPU-only machines")
+        remote = ray.remote(num_cpus=todo[0].threads, num_gpus=gpus, max_retries=max_retries)(run_trial)
+        pending = {}
+        for spec in todo:
+            pending[remote.remote(spec, rev)] = spec
+        prog.running = min(len(todo), int(avail.get("CPU", 1)))
+        while pending:
+            ready, _ = ray.wait(list(pending), num_returns=1)
+            for ref in ready:
+                spec = pending.pop(ref)
+                try:
+                    result = ray.get(ref)
+                except Exception as exc:  # worker died beyond its retries
+                    result = {"spec": spec, "status": "failed", "records": [], "meta": {},
+                              "error": f"{type(exc).__name__}: {exc}"}
+                on_result(result)
+    finally:
+        if started and ray.is_initialized():
+            ray.shutdown()
+

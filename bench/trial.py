@@ -1,0 +1,194 @@
+"""One trial = (suite, task, method, seed, budget): pretrain (cached) -> fine-tune -> evaluate on a
+schedule -> records. Runs the same in-process (serial) or inside a Ray worker."""
+
+from __future__ import annotations
+
+import math
+import platform
+import time
+import traceback
+from dataclasses import asdict, dataclass, fields
+from typing import Any
+
+import numpy as np
+import torch
+
+import bench
+from bench.config import Budget, apply_overrides, get_budget, stable_hash
+from bench.data import Normalizer
+from bench.errors import UserError
+from bench.pretrain import PolicySettings, build_policy, pretrain
+from bench.registry import METHODS, SUITES
+from bench.rollout import Counters, evaluate
+from bench.seeding import derive_seed, seed_everything
+from methods.base import TrialContext
+
+TIMING_COLUMNS = ("wall_s", "finished_at")  # the only columns that differ between identical runs
+
+
+@dataclass(frozen=True)
+class TrialSpec:
+    suite: str
+    task: str
+    method: str
+    seed: int
+    budget: str
+    overrides: tuple[tuple[str, str], ...] = ()  # raw --set items (k, method.k, policy.k), sorted
+    threads: int = 1
+    device: str = "cpu"
+
+    @property
+    def label(self) -> str:
+        return f"{self.suite}/{self.task}/{self.method}/seed{self.seed}"
+
+
+def split_overrides(overrides: dict[str, str], method: str) -> tuple[dict[str, str], dict[str, str]]:
+    """-> (method overrides, policy overrides) that apply to `method`."""
+    mine, pol = {}, {}
+    for k, v in overrides.items():
+        head, _, rest = k.partition(".")
+        if head == "policy" and rest:
+            pol[rest] = v
+        elif rest and head == method:
+            mine[rest] = v
+        elif not rest:
+            mine[k] = v
+    return mine, pol
+
+
+def resolve_config(method_cls, suite, budget: Budget, overrides: dict[str, str], strict: bool = False):
+    """defaults -> preset[suite family] -> preset[suite name] -> budget rollout size -> preset[init:*]
+    -> user overrides. Unprefixed overrides apply only to methods that have the field."""
+    cfg = method_cls.Config()
+    names = {f.name for f in fields(cfg)}
+    for key in (suite.family, suite.name):
+        cfg = apply_overrides(cfg, method_cls.presets.get(key, {}))
+    cfg = apply_overrides(cfg, {k: v for k, v in budget.rollout.items() if k in names})
+    user = {k: v for k, v in overrides.items() if strict or k in names}
+    init = apply_overrides(cfg, user, strict=strict).__dict__.get("init")
+    if init and f"init:{init}" in method_cls.presets:
+        cfg = apply_overrides(cfg, method_cls.presets[f"init:{init}"])
+    return apply_overrides(cfg, user, strict=strict, prefix=f"{method_cls.name}.")
+
+
+def policy_settings(suite, task: str, policy_overrides: dict[str, str]) -> PolicySettings:
+    return PolicySettings().with_overrides({**suite.policy_overrides(task), **policy_overrides})
+
+
+def versions() -> dict[str, str]:
+    import importlib.metadata as md
+
+    out = {"python": platform.python_version(), "diffrl-bench": bench.__version__}
+    for pkg in ("torch", "numpy", "gymnasium", "mujoco", "metaworld", "robosuite", "ray"):
+        try:
+            out[pkg] = md.version(pkg)
+        except md.PackageNotFoundError:
+            pass
+    return out
+
+
+def run_trial(spec: TrialSpec, git_rev: str = "") -> dict[str, Any]:
+    """Run a trial; never raises. -> {"spec", "status", "records", "meta", "error"}."""
+    t0 = time.perf_counter()
+    meta = {"versions": versions(), "git_rev": git_rev, "hardware": f"{platform.machine()} {spec.threads} thread(s)"}
+    try:
+        records, more = _run(spec, t0)
+        meta.update(more)
+        return {"spec": spec, "status": "ok", "records": records, "meta": meta, "error": ""}
+    except Exception as exc:  # a failing trial is recorded, never fatal to the sweep
+        err = f"{type(exc).__name__}: {exc}\n{traceback.format_exc()}"
+        return {"spec": spec, "status": "failed", "records": [], "meta": meta, "error": err,
+                "wall_s": time.perf_counter() - t0}
+
+
+def trial_config(spec: TrialSpec):
+    suite = SUITES.get(spec.suite)()
+    method_cls = METHODS.get(spec.method)
+    budget = suite.budget(get_budget(spec.budget))
+    m_over, p_over = split_overrides(dict(spec.overrides), spec.method)
+    cfg = resolve_config(method_cls, suite, budget, m_over)
+    settings = policy_settings(suite, spec.task, p_over)
+    return suite, method_cls, budget, cfg, settings
+
+
+def config_hash(spec: TrialSpec) -> str:
+    suite, _, budget, cfg, settings = trial_config(spec)
+    return stable_hash({"method": asdict(cfg), "policy": asdict(settings), "budget": asdict(budget),
+                        "spec": asdict(suite.spec(spec.task))})
+
+
+def _run(spec: TrialSpec, t0: float):
+    torch.set_num_threads(spec.threads)
+    suite, method_cls, budget, cfg, settings = trial_config(spec)
+    env_spec = suite.spec(spec.task)
+    chash = config_hash(spec)
+    gen = seed_everything(derive_seed(spec.suite, spec.task, spec.method, spec.seed, "torch"))
+
+    from_scratch = getattr(cfg, "init", "pretrained") == "scratch"
+    if from_scratch:
+        policy = build_policy(method_cls.policy, settings, env_spec)
+        normalizer = Normalizer.from_bounds(env_spec.obs_low, env_spec.obs_high, env_spec.act_dim)
+        pre_info = {"init": "scratch"}
+    else:
+        policy, normalizer, pre_info = pretrain(
+            suite, spec.task, env_spec, method_cls.policy, settings, budget.pretrain_steps,
+            budget.demo_episodes, derive_seed(spec.suite, spec.task, spec.seed, "pretrain"))
+    counters = Counters()
+    env = suite.make_env(spec.task, method_cls.n_envs(cfg), derive_seed(spec.suite, spec.task, spec.seed, "env"))
+    n_eval = min(budget.eval_episodes, getattr(suite, "max_eval_envs", 64))
+    eval_env = suite.make_env(spec.task, n_eval, derive_seed(spec.suite, spec.task, "eval-env"))
+    eval_ids = derive_seed(spec.suite, spec.task, "eval") + np.arange(budget.eval_episodes)
+    ctx = TrialContext(suite, spec.task, env_spec, budget, spec.seed, env, normalizer, policy, gen, counters,
+                       derive_seed(spec.suite, spec.task, spec.seed, "groups"), not from_scratch)
+    method = method_cls(cfg, ctx)
+    eval_gen = torch.Generator()
+    records: list[dict[str, Any]] = []
+    nfe_eval = 0
+
+    def evaluate_now(iteration: int, metrics: dict[str, float]):
+        nonlocal nfe_eval
+        nfe_before = policy.nfe
+        eval_gen.manual_seed(derive_seed(spec.suite, spec.task, spec.seed, "eval-noise", len(records)))
+        saved = ctx.generator
+        ctx.generator = eval_gen
+        with torch.inference_mode():
+            rets, succ = evaluate(eval_env, normalizer, lambda o: method.act(o, env_spec.eval_deterministic), eval_ids)
+        ctx.generator = saved
+        nfe_eval += policy.nfe - nfe_before
+        norm = suite.normalized_score(spec.task, rets, succ)
+        records.append({
+            "eval_index": len(records), "iteration": iteration, "env_steps": counters.env_steps,
+            "wall_s": time.perf_counter() - t0, "nfe": policy.nfe - nfe_eval, "grad_steps": counters.grad_steps,
+            "episodes_seen": counters.episodes, "return_mean": float(rets.mean()), "return_std": float(rets.std()),
+            "success_rate": float(succ.mean()), "normalized_score": float(norm.mean()),
+            "eval_episodes": len(rets), "metrics": {k: float(v) for k, v in metrics.items()},
+        })
+
+    evaluate_now(0, {})
+    next_eval, iteration = budget.eval_every, 0
+    while counters.env_steps < budget.env_steps:
+        metrics = method.train_iteration()
+        iteration += 1
+        bad = [k for k, v in metrics.items() if not math.isfinite(v)]
+        if bad:
+            raise FloatingPointError(f"non-finite {', '.join(bad)} at iteration {iteration}")
+        if counters.env_steps >= next_eval or counters.env_steps >= budget.env_steps:
+            evaluate_now(iteration, metrics)
+            while next_eval <= counters.env_steps:
+                next_eval += budget.eval_every
+    env.close(), eval_env.close()
+    meta = {"config_hash": chash, "config": asdict(cfg), "policy_settings": asdict(settings),
+            "pretrain": pre_info, "eval_rule": suite.eval_rule, "budget_spec": asdict(budget)}
+    return records, meta
+
+
+def validate_spec(spec: TrialSpec) -> None:
+    """Raise UserError for a spec that cannot run (checked when the grid is built)."""
+    suite = SUITES.get(spec.suite)()
+    suite.resolve_tasks(spec.task)
+    m_over, p_over = split_overrides(dict(spec.overrides), spec.method)
+    method_cls = METHODS.get(spec.method)
+    resolve_config(method_cls, suite, suite.budget(get_budget(spec.budget)), m_over)
+    policy_settings(suite, spec.task, p_over)
+    if method_cls.needs_group_resets and not getattr(suite, "supports_group_resets", True):
+        raise UserError(f"method {spec.method!r} needs identical-state group resets, which suite {spec.suite!r} lacks")

@@ -1,0 +1,80 @@
+"""The method contract. A method is one file with one `@register_method("name")` class:
+
+    @register_method("my_method")
+    class MyMethod(Method):
+        Config = MyConfig           # dataclass of hyperparameters, reference defaults documented
+        policy = "diffusion"        # which pretrained family it fine-tunes: diffusion | gaussian
+        presets = {"locomotion": {...}, "manipulation": {...}}   # per suite family or suite name
+        def __init__(self, cfg, ctx): ...
+        def train_iteration(self) -> dict[str, float]: ...       # collect + update, scalar metrics
+        def act(self, obs, deterministic=True): ...              # normalized obs -> normalized chunks
+
+Everything else (budgets, seeding, evaluation, results) belongs to the harness.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, ClassVar
+
+import numpy as np
+import torch
+
+from bench.config import Budget
+from bench.data import Normalizer
+from bench.rollout import Counters, StepCollector
+from suites.base import ChunkVecEnv, EnvSpec
+
+
+@dataclass
+class TrialContext:
+    """What the harness hands a method."""
+
+    suite: Any
+    task: str
+    spec: EnvSpec
+    budget: Budget
+    seed: int
+    env: ChunkVecEnv  # training env with Method.n_envs(cfg) sub-envs
+    normalizer: Normalizer
+    policy: torch.nn.Module  # pretrained (or freshly initialised) policy, the method's own copy
+    generator: torch.Generator
+    counters: Counters
+    group_state_seed: int  # base for the state ids of group rollouts
+    pretrained: bool = True
+
+    def step_collector(self) -> StepCollector:
+        return StepCollector(self.env, self.normalizer, self.counters)
+
+    def next_group_states(self, n_groups: int, group_size: int, iteration: int) -> np.ndarray:
+        """(n_groups * group_size,) state ids: G consecutive envs share one initial state."""
+        base = np.random.default_rng([self.group_state_seed, iteration]).integers(0, 2**31 - 1, n_groups)
+        return np.repeat(base, group_size)
+
+
+class Method:
+    name: ClassVar[str]
+    Config: ClassVar[type]
+    policy: ClassVar[str] = "diffusion"
+    presets: ClassVar[dict[str, dict[str, Any]]] = {}
+    needs_group_resets: ClassVar[bool] = False
+
+    def __init__(self, cfg: Any, ctx: TrialContext):
+        self.cfg, self.ctx = cfg, ctx
+
+    @staticmethod
+    def n_envs(cfg: Any) -> int:
+        return cfg.n_envs
+
+    def train_iteration(self) -> dict[str, float]:
+        raise NotImplementedError
+
+    def act(self, obs: torch.Tensor, deterministic: bool = True) -> torch.Tensor:
+        raise NotImplementedError
+
+    def state_dict(self) -> dict[str, Any]:
+        """Everything needed to resume fine-tuning (subclasses add optimizers and critics)."""
+        return {"policy": self.ctx.policy.state_dict()}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.ctx.policy.load_state_dict(state["policy"])

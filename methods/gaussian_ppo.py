@@ -1,0 +1,111 @@
+"""Gaussian PPO: the DPPO paper's Gaussian baseline, fine-tuning a BC-pretrained MLP Gaussian policy
+over action chunks (or training it from scratch with `--set init=scratch`).
+
+Reads top to bottom: config -> rollout -> advantages (GAE, truncation bootstrapped) -> PPO update.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+import torch
+
+from bench.advantage import RunningReturnStd
+from bench.policies.nets import Critic
+from bench.ppo import clipped_policy_loss, gae_targets, normalize
+from bench.registry import register_method
+from methods.base import Method
+
+
+@dataclass(frozen=True)
+class GaussianPPOConfig:
+    init: Literal["pretrained", "scratch"] = "pretrained"  # scratch: no BC, CleanRL-like defaults
+    n_envs: int = 40  # DPPO gym fine-tuning
+    n_steps: int = 500  # chunk steps per env per iteration
+    update_epochs: int = 5
+    batch_size: int = 50_000  # minibatch size (capped at the rollout size)
+    actor_lr: float = 1e-4
+    critic_lr: float = 1e-3
+    gamma: float = 0.99  # per chunk step
+    gae_lambda: float = 0.95
+    clip: float = 0.01  # matches the mean-over-elements log-prob
+    vf_coef: float = 0.5
+    ent_coef: float = 0.0
+    target_kl: float | None = 1.0
+    max_grad_norm: float | None = None
+    std_init: float = 0.1  # fine-tuning std, state independent, learnable, clamped to [std_min, std_max]
+    std_min: float = 0.01
+    std_max: float = 0.2
+    reward_scaling: bool = True  # divide rewards by a running std of the discounted return
+    critic_dims: tuple[int, ...] = (256, 256, 256)
+
+
+@register_method("gaussian_ppo")
+class GaussianPPO(Method):
+    Config = GaussianPPOConfig
+    policy = "gaussian"
+    presets = {
+        "manipulation": {"gamma": 0.999, "n_envs": 50, "batch_size": 10_000, "update_epochs": 10},
+        "init:scratch": {"clip": 0.2, "std_init": 0.5, "std_max": 1.0, "actor_lr": 3e-4, "critic_lr": 3e-4,
+                         "update_epochs": 10, "target_kl": None},
+    }
+
+    def __init__(self, cfg: GaussianPPOConfig, ctx):
+        super().__init__(cfg, ctx)
+        self.actor = ctx.policy
+        self.actor.set_std_range(cfg.std_init, cfg.std_min, cfg.std_max)
+        self.critic = Critic(ctx.spec.obs_dim, cfg.critic_dims)
+        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=cfg.actor_lr)
+        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.critic_lr)
+        self.collector = ctx.step_collector()
+        self.scaler = RunningReturnStd(cfg.n_envs, cfg.gamma) if cfg.reward_scaling else None
+
+    def act(self, obs, deterministic=True):
+        return self.actor.sample(obs, self.ctx.generator, deterministic)[0]
+
+    def _rollout_step(self, obs):
+        actions, logp = self.actor.sample(obs, self.ctx.generator)
+        return actions, {"actions": actions, "logprob": logp}
+
+    def train_iteration(self):
+        cfg = self.cfg
+        batch = self.collector.collect(self._rollout_step, cfg.n_steps)
+        adv, ret, _ = gae_targets(batch, self.critic, cfg.gamma, cfg.gae_lambda, self.scaler)
+        obs, actions = batch.obs.flatten(0, 1), batch.extras["actions"].flatten(0, 1)
+        old_logp, adv, ret = batch.extras["logprob"].flatten(), adv.flatten(), ret.flatten()
+
+        n, mb = len(obs), min(cfg.batch_size, len(obs))
+        stats, stop = [], False
+        for _ in range(cfg.update_epochs):
+            perm = torch.randperm(n, generator=self.ctx.generator)
+            for start in range(0, n - mb + 1, mb):
+                i = perm[start:start + mb]
+                new_logp = self.actor.logprob(self.actor.mean(obs[i]), actions[i])
+                pg, kl, clipfrac = clipped_policy_loss(new_logp, old_logp[i], normalize(adv[i]), cfg.clip)
+                v_loss = 0.5 * ((self.critic(obs[i]) - ret[i]) ** 2).mean()
+                loss = pg + cfg.vf_coef * v_loss - cfg.ent_coef * self.actor.entropy()
+                self.actor_opt.zero_grad(), self.critic_opt.zero_grad()
+                loss.backward()
+                if cfg.max_grad_norm is not None:
+                    torch.nn.utils.clip_grad_norm_(self.actor.parameters(), cfg.max_grad_norm)
+                self.actor_opt.step(), self.critic_opt.step()
+                self.ctx.counters.grad_steps += 1
+                stats.append((pg.item(), v_loss.item(), kl.item(), clipfrac.item()))
+                if cfg.target_kl is not None and kl.item() > cfg.target_kl:
+                    stop = True
+                    break
+            if stop:
+                break
+        pg, vl, kl, cf = (sum(s[j] for s in stats) / len(stats) for j in range(4))
+        return {"pg_loss": pg, "v_loss": vl, "approx_kl": kl, "clipfrac": cf, "std": self.actor.std().mean().item()}
+
+    def state_dict(self):
+        return {"policy": self.actor.state_dict(), "critic": self.critic.state_dict(),
+                "actor_opt": self.actor_opt.state_dict(), "critic_opt": self.critic_opt.state_dict()}
+
+    def load_state_dict(self, state):
+        self.actor.load_state_dict(state["policy"])
+        self.critic.load_state_dict(state["critic"])
+        self.actor_opt.load_state_dict(state["actor_opt"])
+        self.critic_opt.load_state_dict(state["critic_opt"])

@@ -1,0 +1,180 @@
+"""The suite contract: tasks, their EnvSpecs, chunk-aware vector envs, demonstrations, scores."""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from dataclasses import dataclass, replace
+from typing import Any, ClassVar, Literal
+
+import numpy as np
+
+from bench.config import Budget
+from bench.data import Episode
+from bench.errors import UserError
+
+
+@dataclass(frozen=True)
+class EnvSpec:
+    """What the harness needs to know about one task."""
+
+    task: str
+    obs_dim: int
+    act_dim: int
+    max_episode_steps: int
+    horizon_steps: int = 4  # Ta: action-chunk length the policy predicts
+    act_steps: int = 4  # executed steps of each chunk (one "env step" of the policy MDP)
+    score: Literal["success", "return"] = "success"  # what normalized_score is built from
+    return_random: float = 0.0  # references for 100 (R - random) / (expert - random)
+    return_expert: float = 1.0
+    obs_low: tuple[float, ...] | None = None  # bounds used to normalize when no demos exist
+    obs_high: tuple[float, ...] | None = None
+    eval_deterministic: bool = True  # evaluation samples near-deterministically (see policies)
+
+
+@dataclass
+class ChunkStep:
+    """Result of executing one action chunk in every env. Shapes: (n_envs, ...)."""
+
+    obs: np.ndarray  # next observation; the reset observation where an episode ended
+    reward: np.ndarray  # rewards summed over the executed steps of the chunk
+    terminated: np.ndarray  # bool
+    truncated: np.ndarray  # bool (time limit); bootstrap from final_obs
+    final_obs: np.ndarray  # the last observation of the chunk, before any reset
+    success: np.ndarray  # bool: success reached at some step of this chunk
+    steps: np.ndarray  # int: env steps executed (< act_steps when an episode ended mid-chunk)
+
+
+class ChunkVecEnv(ABC):
+    """A vector env that executes whole action chunks and resets ended episodes itself.
+
+    Gymnasium's vector envs step every sub-env once per call, so after an autoreset they would run
+    the rest of a stale chunk in the new episode; executing chunks per env avoids that.
+    `reset(state_ids)`: envs given the same id start from bitwise-identical states (GRPO groups,
+    fixed evaluation states); `None` draws fresh states from each env's own seeded RNG.
+    """
+
+    num_envs: int
+    spec: EnvSpec
+
+    @abstractmethod
+    def reset(self, state_ids: np.ndarray | None = None) -> np.ndarray: ...
+
+    @abstractmethod
+    def step_chunk(self, actions: np.ndarray) -> ChunkStep:
+        """actions: (n_envs, act_steps, act_dim) in the env's own action units."""
+
+    def close(self) -> None:  # noqa: B027 - optional hook
+        pass
+
+
+class GymChunkVecEnv(ChunkVecEnv):
+    """ChunkVecEnv over a list of single gymnasium envs, stepped in-process (IPC costs more than it
+    saves on two cores). `reset_to(env, state_id)` puts one env into the identical state for an id."""
+
+    def __init__(self, envs: list[Any], spec: EnvSpec, seed: int, reset_to, success_fn=None):
+        self.envs, self.spec, self.num_envs = envs, spec, len(envs)
+        self._reset_to, self._success_fn = reset_to, success_fn or (lambda info: bool(info.get("success", 0)))
+        self._rng = np.random.default_rng(seed)
+        self._t = np.zeros(self.num_envs, dtype=np.int64)
+        self._obs = np.zeros((self.num_envs, spec.obs_dim))
+
+    def _fresh(self, i: int) -> np.ndarray:
+        obs = self._reset_to(self.envs[i], int(self._rng.integers(2**31 - 1)))
+        self._t[i] = 0
+        return np.asarray(obs, dtype=np.float64)
+
+    def reset(self, state_ids=None):
+        for i in range(self.num_envs):
+            if state_ids is None:
+                self._obs[i] = self._fresh(i)
+            else:
+                self._obs[i] = np.asarray(self._reset_to(self.envs[i], int(state_ids[i])), dtype=np.float64)
+                self._t[i] = 0
+        return self._obs.copy()
+
+    def step_chunk(self, actions):
+        n, d = self.num_envs, self.spec.obs_dim
+        out = ChunkStep(np.zeros((n, d)), np.zeros(n), np.zeros(n, bool), np.zeros(n, bool),
+                        np.zeros((n, d)), np.zeros(n, bool), np.zeros(n, np.int64))
+        for i, env in enumerate(self.envs):
+            obs = self._obs[i]
+            for a in actions[i]:
+                obs, r, term, trunc, info = env.step(a)
+                self._t[i] += 1
+                out.reward[i] += float(r)
+                out.steps[i] += 1
+                out.success[i] |= self._success_fn(info)
+                trunc = bool(trunc) or self._t[i] >= self.spec.max_episode_steps
+                if term or trunc:
+                    out.terminated[i], out.truncated[i] = bool(term), not bool(term)
+                    break
+            out.final_obs[i] = obs
+            self._obs[i] = self._fresh(i) if (out.terminated[i] or out.truncated[i]) else obs
+        out.obs[:] = self._obs
+        return out
+
+    def close(self):
+        for env in self.envs:
+            env.close()
+
+
+class Suite(ABC):
+    """Subclass, decorate with `@register_suite("name")`, and fill in the class attributes."""
+
+    name: ClassVar[str]
+    tasks: ClassVar[tuple[str, ...]]
+    default_tasks: ClassVar[tuple[str, ...]]
+    family: ClassVar[str] = "toy"  # selects method presets: toy | locomotion | manipulation
+    eval_rule: ClassVar[str] = ""  # one line stating the evaluation protocol, written into results
+
+    def check_available(self) -> None:
+        """Raise UserError naming the missing optional dependency, if any."""
+
+    @abstractmethod
+    def spec(self, task: str) -> EnvSpec: ...
+
+    @abstractmethod
+    def make_env(self, task: str, n_envs: int, seed: int) -> ChunkVecEnv: ...
+
+    @abstractmethod
+    def demos(self, task: str, n_episodes: int, seed: int) -> list[Episode]:
+        """Deterministic in `seed`; the harness caches the result by content hash."""
+
+    def demo_provenance(self, task: str) -> dict[str, Any]:
+        """What produced the demos (expert, noise); part of the cache key."""
+        return {}
+
+    def policy_overrides(self, task: str) -> dict[str, Any]:
+        """Suite-wide policy architecture settings (shared by every method, part of the cache key)."""
+        return {}
+
+    def budget(self, budget: Budget) -> Budget:
+        """Scale a named budget for this suite (e.g. longer episodes need more env steps)."""
+        return budget
+
+    def normalized_score(self, task: str, returns: np.ndarray, successes: np.ndarray) -> np.ndarray:
+        spec = self.spec(task)
+        if spec.score == "success":
+            return 100.0 * successes.astype(np.float64)
+        return 100.0 * (returns - spec.return_random) / (spec.return_expert - spec.return_random)
+
+    def resolve_tasks(self, text: str | None) -> list[str]:
+        if text is None:
+            return list(self.default_tasks)
+        names = list(self.tasks) if text == "all" else [t.strip() for t in text.split(",") if t.strip()]
+        if not names:
+            raise UserError("empty task list; give task names separated by commas, or 'all'")
+        for t in names:
+            if t not in self.tasks:
+                import difflib
+
+                close = difflib.get_close_matches(t, self.tasks, n=1)
+                raise UserError(
+                    f"unknown task {t!r} for suite {self.name!r}; known: {', '.join(self.tasks)}"
+                    + (f". Did you mean {close[0]!r}?" if close else "")
+                )
+        return list(dict.fromkeys(names))
+
+
+def with_chunk(spec: EnvSpec, horizon_steps: int, act_steps: int) -> EnvSpec:
+    return replace(spec, horizon_steps=horizon_steps, act_steps=act_steps)
