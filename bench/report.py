@@ -10,7 +10,7 @@ import base64
 import html
 import io
 import json
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from pathlib import Path
 
 import numpy as np
@@ -125,7 +125,8 @@ def _html_table(df: pd.DataFrame, tid: str) -> str:
     if not len(df):
         return "<p><em>none</em></p>"
     df = _fmt(df)
-    head = "".join(f"<th onclick=\"sortTable('{tid}',{i})\">{html.escape(str(c))}</th>" for i, c in enumerate(df.columns))
+    head = "".join(f"<th onclick=\"sortTable('{tid}',{i})\">{html.escape(str(c))}</th>"
+                   for i, c in enumerate(df.columns))
     body = "".join("<tr>" + "".join(f"<td>{html.escape(str(v))}</td>" for v in row) + "</tr>"
                    for row in df.itertuples(index=False))
     return f"<table id='{tid}' class='sortable'><thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>"
@@ -159,7 +160,7 @@ def generate(results_dir: Path, out_dir: Path) -> dict[str, Path]:
         figs[name] = png
     tasks_tbl.to_csv(out_dir / "per_task.csv", index=False)
     board.to_csv(out_dir / "leaderboard.csv", index=False)
-    stamp = datetime.now(timezone.utc).isoformat(timespec="seconds")
+    stamp = datetime.now(UTC).isoformat(timespec="seconds")
 
     md = ["# diffrl-bench leaderboard", "", f"Generated {stamp}.", "",
           "Final-evaluation normalized score (success rate x 100, or D4RL-style normalized return), "

@@ -37,8 +37,8 @@ def records_to_frame(result: dict[str, Any], chash: str, finished_at: str) -> pd
     base = {**key, "trial_id": trial_id(key), "status": result["status"], "error": result["error"],
             "config": config, "meta": json.dumps(meta, sort_keys=True, default=str),
             "schema_version": RESULTS_SCHEMA_VERSION, "finished_at": finished_at}
-    rows = [{**base, **{k: v for k, v in r.items() if k != "metrics"}, "metrics": json.dumps(r["metrics"], sort_keys=True)}
-            for r in result["records"]]
+    rows = [{**base, **{k: v for k, v in r.items() if k != "metrics"},
+             "metrics": json.dumps(r["metrics"], sort_keys=True)} for r in result["records"]]
     if not rows:
         rows = [{**base, "eval_index": -1, "wall_s": result.get("wall_s", float("nan")), "metrics": "{}"}]
     return pd.DataFrame(rows).reindex(columns=COLUMNS)

@@ -8,7 +8,7 @@ import os
 import subprocess
 import time
 from dataclasses import dataclass
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from pathlib import Path
 
 from bench import results as res
@@ -99,7 +99,7 @@ def run_sweep(grid: list[TrialSpec], results_dir: Path, scheduler: str = "ray", 
             prog.done += ok
             prog.failed += not ok
             prog.running = max(prog.running - 1, 0)
-            stamp = datetime.now(timezone.utc).isoformat(timespec="seconds")
+            stamp = datetime.now(UTC).isoformat(timespec="seconds")
             table = res.merge(table, res.records_to_frame(result, hashes[result["spec"]], stamp))
             res.write(results_dir, table)
             secs = result["records"][-1]["wall_s"] if result["records"] else result.get("wall_s", 0.0)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
+from contextlib import contextmanager
 from dataclasses import dataclass, replace
 from typing import Any, ClassVar, Literal
 
@@ -127,7 +128,7 @@ class Suite(ABC):
     family: ClassVar[str] = "toy"  # selects method presets: toy | locomotion | manipulation
     eval_rule: ClassVar[str] = ""  # one line stating the evaluation protocol, written into results
 
-    def check_available(self) -> None:
+    def check_available(self) -> None:  # noqa: B027 - optional hook
         """Raise UserError naming the missing optional dependency, if any."""
 
     @abstractmethod
@@ -178,3 +179,19 @@ class Suite(ABC):
 
 def with_chunk(spec: EnvSpec, horizon_steps: int, act_steps: int) -> EnvSpec:
     return replace(spec, horizon_steps=horizon_steps, act_steps=act_steps)
+
+
+@contextmanager
+def preserved_global_rng():
+    """Restore Python's, numpy's and torch's global RNG states afterwards: simulators and expert
+    trainers reseed them, and a trial's policy initialisation must not depend on whether its demos
+    came from the cache or were generated just now."""
+    import random
+
+    import torch
+
+    states = random.getstate(), np.random.get_state(), torch.get_rng_state()
+    try:
+        yield
+    finally:
+        random.setstate(states[0]), np.random.set_state(states[1]), torch.set_rng_state(states[2])

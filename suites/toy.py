@@ -138,7 +138,8 @@ class ToySuite(Suite):
         obs = env.reset(np.arange(n_episodes) + 10**6 + seed)
         worse = rng.random(n_episodes) < self.demo_provenance(task)["worse_mode_prob"]
         traj_o, traj_a, traj_r = [], [], []
-        alive, ended, success, term = np.ones(n_episodes, bool), np.zeros(n_episodes, int), np.zeros(n_episodes, bool), np.zeros(n_episodes, bool)
+        alive, ended = np.ones(n_episodes, bool), np.zeros(n_episodes, int)
+        success, term = np.zeros(n_episodes, bool), np.zeros(n_episodes, bool)
         for t in range(self.SPECS[task].max_episode_steps):
             a = _expert_actions(task, obs, worse, rng)
             res = env.step_chunk(a[:, None])

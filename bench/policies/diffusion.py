@@ -111,7 +111,9 @@ class DiffusionPolicy(nn.Module):
         S = sc.steps or self.K
         if sc.kind == "ddpm" and S != self.K:
             raise ValueError("ddpm sampling cannot skip steps; use kind='ddim'")
-        ts = np.round(np.linspace(self.K - 1, -1, S + 1)).astype(np.int64) if S != self.K else np.arange(self.K - 1, -2, -1)
+        if S == self.K:
+            return torch.arange(self.K - 1, -2, -1)
+        ts = np.round(np.linspace(self.K - 1, -1, S + 1)).astype(np.int64)
         return torch.as_tensor(ts)
 
     def eps(self, x, t, obs, net: nn.Module | None = None) -> torch.Tensor:
@@ -126,7 +128,7 @@ class DiffusionPolicy(nn.Module):
         ab_prev = self.alphas_cumprod[t_prev].view(-1, 1, 1)
         if sc.kind == "ddpm":
             mean, std = ddpm_step(x, eps, ab_t, ab_prev, self.cfg.clamp_x0)
-            det_mean, _ = mean, std
+            det_mean = mean
         elif sc.kind == "sde":
             mean, std = sde_step(x, eps, ab_t, ab_prev)
             det_mean, _ = ddim_step(x, eps, ab_t, ab_prev, 0.0, self.cfg.clamp_x0)
@@ -134,10 +136,11 @@ class DiffusionPolicy(nn.Module):
             eta = 0.0 if sc.kind == "ode" else sc.eta
             mean, std = ddim_step(x, eps, ab_t, ab_prev, eta, self.cfg.clamp_x0)
             det_mean, _ = ddim_step(x, eps, ab_t, ab_prev, 0.0, self.cfg.clamp_x0)
-        stoch = torch.as_tensor(stochastic, device=x.device).view(-1, 1, 1) if not isinstance(stochastic, bool) else stochastic
-        if stoch is not True:
-            mean = torch.where(torch.as_tensor(stoch), mean, det_mean)
-            std = torch.where(torch.as_tensor(stoch), std, torch.zeros_like(std))
+        if stochastic is not True:
+            stoch = torch.as_tensor(stochastic, device=x.device)
+            stoch = stoch.view(-1, 1, 1) if stoch.dim() else stoch
+            mean = torch.where(stoch, mean, det_mean)
+            std = torch.where(stoch, std, torch.zeros_like(std))
         return mean, std.expand_as(mean)
 
     def gaussian_logprob(self, x_next, mean, std, sc: SamplerConfig) -> torch.Tensor:
@@ -164,7 +167,8 @@ class DiffusionPolicy(nn.Module):
         for j in range(S):
             stoch = True if stochastic_mask is None else bool(stochastic_mask[j])
             t = ts[j].expand(B)
-            mean, std = self.step_dist(x, t, ts[j + 1].expand(B), obs, sc, stoch, frozen if j < n_frozen else None)
+            net = frozen if j < n_frozen else None
+            mean, std = self.step_dist(x, t, ts[j + 1].expand(B), obs, sc, stoch, net)
             if train and stoch:
                 std = torch.clamp(std, min=sc.min_sampling_std)
             elif not train:

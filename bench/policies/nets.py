@@ -10,7 +10,8 @@ from torch import nn
 ACTIVATIONS = {"relu": nn.ReLU, "mish": nn.Mish, "tanh": nn.Tanh, "gelu": nn.GELU}
 
 
-def mlp(in_dim: int, dims: tuple[int, ...], out_dim: int, activation: str = "mish", residual: bool = False) -> nn.Module:
+def mlp(in_dim: int, dims: tuple[int, ...], out_dim: int, activation: str = "mish",
+        residual: bool = False) -> nn.Module:
     """Linear-act stacks; with `residual`, equal-width layers after the first get skip connections."""
     act = ACTIVATIONS[activation]
     layers: list[nn.Module] = []

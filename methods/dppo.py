@@ -1,0 +1,160 @@
+"""DPPO (Ren et al. 2024): PPO over the two-level MDP of env steps x denoising steps.
+
+A frozen copy of the pretrained denoiser runs the first K - K' steps of every chain; the trained copy
+runs the last K' and each of those steps is an action of the inner MDP. GAE runs over env (chunk)
+steps; the advantage of an env step is shared by its K' denoising steps, discounted by
+gamma_denoise^(K'-1-i). Minibatches sample (env step, denoising step) pairs jointly.
+Deviation from the reference code: truncated episodes bootstrap from V(final observation).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+
+from bench.advantage import RunningReturnStd
+from bench.policies.diffusion import SamplerConfig
+from bench.policies.nets import Critic
+from bench.ppo import clipped_policy_loss, gae_targets, normalize
+from bench.registry import register_method
+from methods.base import Method
+
+
+@dataclass(frozen=True)
+class DPPOConfig:
+    n_envs: int = 40  # DPPO gym fine-tuning defaults
+    n_steps: int = 500  # chunk steps per env per iteration
+    ft_denoising_steps: int = 10  # K': trained (last) denoising steps, of K = policy.denoising_steps
+    update_epochs: int = 5
+    batch_size: int = 50_000  # (env step, denoising step) pairs per minibatch
+    actor_lr: float = 1e-4
+    critic_lr: float = 1e-3
+    gamma: float = 0.99  # per chunk step
+    gae_lambda: float = 0.95
+    gamma_denoise: float = 0.99
+    clip: float = 0.01  # clip at the cleanest trained step
+    clip_base: float = 0.01  # clip at the noisiest trained step; exponential schedule in between
+    clip_rate: float = 3.0
+    vf_coef: float = 0.5
+    target_kl: float | None = 1.0
+    max_grad_norm: float | None = None
+    reward_scaling: bool = True
+    critic_warmup_iters: int = 0  # iterations that update only the critic
+    min_sampling_std: float = 0.1
+    min_logprob_std: float = 0.1
+    critic_dims: tuple[int, ...] = (256, 256, 256)
+
+
+def clip_schedule(n_steps: int, base: float, final: float, rate: float = 3.0) -> torch.Tensor:
+    """(K',) clip per trained step, i = 0 the noisiest: base + (final - base)(e^{rate i/(K'-1)} - 1)/(e^rate - 1).
+    With K' = 1 the single step gets `final` (the reference divides by zero there)."""
+    if n_steps == 1:
+        return torch.tensor([final])
+    i = torch.arange(n_steps, dtype=torch.float64)
+    w = (torch.exp(rate * i / (n_steps - 1)) - 1) / (math.exp(rate) - 1)
+    return (base + (final - base) * w).float()
+
+
+def denoise_discount(n_steps: int, gamma_denoise: float) -> torch.Tensor:
+    """(K',) weights gamma_denoise^(K'-1-i), i = 0 the noisiest trained step."""
+    return gamma_denoise ** torch.arange(n_steps - 1, -1, -1, dtype=torch.float32)
+
+
+@register_method("dppo")
+class DPPO(Method):
+    Config = DPPOConfig
+    policy = "diffusion"
+    presets = {
+        "manipulation": {"n_envs": 50, "gamma": 0.999, "batch_size": 7_500, "update_epochs": 10,
+                         "actor_lr": 1e-5, "clip_base": 0.001, "clip": 0.01, "critic_warmup_iters": 2},
+    }
+
+    def __init__(self, cfg: DPPOConfig, ctx):
+        super().__init__(cfg, ctx)
+        self.actor = ctx.policy
+        K, Kp = self.actor.K, cfg.ft_denoising_steps
+        if not 1 <= Kp <= K:
+            raise ValueError(f"ft_denoising_steps must be in [1, {K}], got {Kp}")
+        self.n_frozen = K - Kp
+        self.frozen = self.actor.frozen_copy()
+        self.sampler = SamplerConfig("ddpm", min_sampling_std=cfg.min_sampling_std,
+                                     min_logprob_std=cfg.min_logprob_std)
+        self.critic = Critic(ctx.spec.obs_dim, cfg.critic_dims)
+        self.actor_opt = torch.optim.Adam(self.actor.net.parameters(), lr=cfg.actor_lr)
+        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.critic_lr)
+        self.collector = ctx.step_collector()
+        self.scaler = RunningReturnStd(cfg.n_envs, cfg.gamma) if cfg.reward_scaling else None
+        self.clips = clip_schedule(Kp, cfg.clip_base, cfg.clip, cfg.clip_rate)
+        self.discount = denoise_discount(Kp, cfg.gamma_denoise)
+        self.iteration = 0
+
+    def _sample(self, obs, train: bool):
+        return self.actor.sample(obs, self.sampler, train=train, generator=self.ctx.generator,
+                                 frozen=self.frozen, n_frozen=self.n_frozen, record_logprob=train)
+
+    def act(self, obs, deterministic=True):
+        return self._sample(obs, train=False).actions
+
+    def _rollout_step(self, obs):
+        out = self._sample(obs, train=True)
+        return out.actions, {"chain": out.chain[:, self.n_frozen:], "logprob": out.logprob[:, self.n_frozen:]}
+
+    def train_iteration(self):
+        cfg, Kp = self.cfg, self.cfg.ft_denoising_steps
+        batch = self.collector.collect(self._rollout_step, cfg.n_steps)
+        adv, ret, _ = gae_targets(batch, self.critic, cfg.gamma, cfg.gae_lambda, self.scaler)
+        obs = batch.obs.flatten(0, 1)  # (M, obs_dim), M = T * N env steps
+        chain = batch.extras["chain"].flatten(0, 1)  # (M, K'+1, Ta, Da)
+        old_logp = batch.extras["logprob"].flatten(0, 1)  # (M, K')
+        adv, ret = adv.flatten(), ret.flatten()
+        warmup = self.iteration < cfg.critic_warmup_iters
+        self.iteration += 1
+
+        n_pairs = len(obs) * Kp
+        mb = min(cfg.batch_size, n_pairs)
+        stats, stop = [], False
+        for _ in range(cfg.update_epochs):
+            perm = torch.randperm(n_pairs, generator=self.ctx.generator)
+            for start in range(0, n_pairs - mb + 1, mb):
+                p = perm[start:start + mb]
+                e, i = p // Kp, p % Kp
+                v_loss = 0.5 * ((self.critic(obs[e]) - ret[e]) ** 2).mean()
+                if warmup:
+                    pg = kl = cf = torch.zeros(())
+                    loss = cfg.vf_coef * v_loss
+                else:
+                    new_logp, _, _ = self.actor.step_logprob(obs[e], chain[e, i], chain[e, i + 1], i + self.n_frozen,
+                                                             self.sampler)
+                    a = normalize(adv[e]) * self.discount[i]
+                    pg, kl, cf = clipped_policy_loss(new_logp, old_logp[e, i], a, self.clips[i])
+                    loss = pg + cfg.vf_coef * v_loss
+                self.actor_opt.zero_grad(), self.critic_opt.zero_grad()
+                loss.backward()
+                if cfg.max_grad_norm is not None:
+                    torch.nn.utils.clip_grad_norm_(self.actor.net.parameters(), cfg.max_grad_norm)
+                if not warmup:
+                    self.actor_opt.step()
+                self.critic_opt.step()
+                self.ctx.counters.grad_steps += 1
+                stats.append((pg.item(), v_loss.item(), kl.item(), cf.item()))
+                if cfg.target_kl is not None and kl.item() > cfg.target_kl:
+                    stop = True
+                    break
+            if stop:
+                break
+        pg, vl, kl, cf = (sum(s[j] for s in stats) / len(stats) for j in range(4))
+        return {"pg_loss": pg, "v_loss": vl, "approx_kl": kl, "clipfrac": cf}
+
+    def state_dict(self):
+        return {"policy": self.actor.state_dict(), "critic": self.critic.state_dict(),
+                "actor_opt": self.actor_opt.state_dict(), "critic_opt": self.critic_opt.state_dict(),
+                "iteration": self.iteration}
+
+    def load_state_dict(self, state):
+        self.actor.load_state_dict(state["policy"])
+        self.critic.load_state_dict(state["critic"])
+        self.actor_opt.load_state_dict(state["actor_opt"])
+        self.critic_opt.load_state_dict(state["critic_opt"])
+        self.iteration = state["iteration"]

@@ -1,0 +1,143 @@
+"""Diffusion core against independent computations: diffusers' schedulers, closed-form Gaussians."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from diffusers import DDIMScheduler, DDPMScheduler
+
+from bench.policies.diffusion import (
+    DiffusionConfig,
+    DiffusionPolicy,
+    SamplerConfig,
+    cosine_betas,
+    ddim_step,
+    ddpm_step,
+)
+from methods.dppo import clip_schedule, denoise_discount
+
+K = 20
+
+
+def _ab(t_prev, ab):
+    return torch.tensor(float(ab[t_prev]) if t_prev >= 0 else 1.0)
+
+
+def test_cosine_schedule_matches_diffusers_squaredcos():
+    ours = cosine_betas(K)
+    theirs = DDPMScheduler(num_train_timesteps=K, beta_schedule="squaredcos_cap_v2").betas.double().numpy()
+    np.testing.assert_allclose(ours, theirs, rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.parametrize("t", [19, 10, 3, 1, 0])
+def test_ddpm_step_equals_diffusers(t):
+    betas = cosine_betas(K)
+    sch = DDPMScheduler(num_train_timesteps=K, trained_betas=betas.tolist(), variance_type="fixed_small",
+                        clip_sample=True, clip_sample_range=1.0, prediction_type="epsilon")
+    sch.set_timesteps(K)
+    g = torch.Generator().manual_seed(t)
+    x, eps = torch.randn(5, 4, 3, generator=g) * 1.5, torch.randn(5, 4, 3, generator=g)
+    ab = sch.alphas_cumprod
+    theirs = sch.step(eps, t, x, generator=torch.Generator().manual_seed(123)).prev_sample
+    mean, std = ddpm_step(x, eps, ab[t], _ab(t - 1, ab))
+    noise = torch.randn(x.shape, generator=torch.Generator().manual_seed(123))
+    ours = mean + (std * noise if t > 0 else 0)
+    torch.testing.assert_close(ours, theirs, rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("eta", [0.0, 0.5, 1.0])
+@pytest.mark.parametrize("n_steps", [20, 5])
+def test_ddim_step_equals_diffusers(eta, n_steps):
+    betas = cosine_betas(K)
+    sch = DDIMScheduler(num_train_timesteps=K, trained_betas=betas.tolist(), clip_sample=True,
+                        set_alpha_to_one=True, prediction_type="epsilon")
+    sch.set_timesteps(n_steps)
+    ab = sch.alphas_cumprod
+    for t in sch.timesteps.tolist():
+        t_prev = t - K // n_steps
+        g = torch.Generator().manual_seed(t)
+        x, eps = torch.randn(6, 4, 2, generator=g), torch.randn(6, 4, 2, generator=g)
+        theirs = sch.step(eps, t, x, eta=eta, generator=torch.Generator().manual_seed(7)).prev_sample
+        mean, std = ddim_step(x, eps, ab[t], _ab(t_prev, ab), eta)
+        ours = mean + std * torch.randn(x.shape, generator=torch.Generator().manual_seed(7)) if eta > 0 else mean
+        torch.testing.assert_close(ours, theirs, rtol=1e-5, atol=1e-5)
+
+
+def _policy(act_steps=3, seed=0):
+    torch.manual_seed(seed)
+    return DiffusionPolicy(DiffusionConfig(denoising_steps=K, denoiser_dims=(32, 32)), 5, 2, 4, act_steps)
+
+
+@pytest.mark.parametrize("reduce", ["mean", "sum"])
+def test_sampled_step_logprob_is_closed_form_gaussian(reduce):
+    pol, sc = _policy(), SamplerConfig("ddpm", logprob_reduce=reduce)
+    obs = torch.randn(8, 5)
+    out = pol.sample(obs, sc, generator=torch.Generator().manual_seed(1))
+    ts = pol.timesteps(sc)
+    for j in [0, 7, K - 1]:
+        x, x_next = out.chain[:, j], out.chain[:, j + 1]
+        mean, std = pol.step_dist(x, ts[j].expand(8), ts[j + 1].expand(8), obs, sc)
+        std = torch.clamp(std, min=max(sc.min_sampling_std, sc.min_logprob_std))
+        if j == K - 1:  # the stored final latent is clamped to [-1, 1]; score the unclamped draw
+            continue
+        lp = torch.distributions.Normal(mean, std).log_prob(x_next).clamp(-5, 2)[:, :3]
+        expect = lp.mean(dim=(1, 2)) if reduce == "mean" else lp.sum(dim=(1, 2))
+        torch.testing.assert_close(out.logprob[:, j], expect, rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("kind", ["ddpm", "ddim", "sde"])
+def test_recomputed_logprobs_equal_rollout(kind):
+    """Before any update the ratio exp(new - old) of every stored transition is 1."""
+    pol = _policy()
+    sc = SamplerConfig(kind, steps=None if kind == "ddpm" else 10)
+    obs = torch.randn(16, 5)
+    out = pol.sample(obs, sc, generator=torch.Generator().manual_seed(2))
+    S = out.logprob.shape[1]
+    j = torch.arange(S - 1).repeat(16)  # last stored latent is clamped; skip it
+    b = torch.arange(16).repeat_interleave(S - 1)
+    new, _, _ = pol.step_logprob(obs[b], out.chain[b, j], out.chain[b, j + 1], j, sc)
+    ratio = torch.exp(new - out.logprob[b, j])
+    torch.testing.assert_close(ratio, torch.ones_like(ratio), rtol=0, atol=1e-5)
+
+
+def test_eval_sampling_is_near_deterministic_and_in_range():
+    pol, sc = _policy(), SamplerConfig("ddpm")
+    obs = torch.randn(4, 5)
+    a1 = pol.sample(obs, sc, train=False, generator=torch.Generator().manual_seed(0)).actions
+    a2 = pol.sample(obs, sc, train=False, generator=torch.Generator().manual_seed(0)).actions
+    assert torch.equal(a1, a2) and a1.abs().max() <= 1
+
+
+def test_stochastic_mask_makes_steps_deterministic():
+    pol, sc = _policy(), SamplerConfig("ddim", steps=10, eta=1.0)
+    obs = torch.randn(4, 5)
+    mask = np.zeros(10, bool)
+    init = torch.randn(4, 4, 2)
+    a = pol.sample(obs, sc, generator=torch.Generator().manual_seed(0), stochastic_mask=mask, init_noise=init)
+    b = pol.sample(obs, sc, generator=torch.Generator().manual_seed(9), stochastic_mask=mask, init_noise=init)
+    assert torch.equal(a.actions, b.actions)
+    assert torch.all(a.logprob == 0)
+
+
+def test_dppo_clip_schedule_and_denoise_discount_formulas():
+    Kp, base, final = 10, 0.001, 0.01
+    got = clip_schedule(Kp, base, final)
+    for i in range(Kp):
+        expect = base + (final - base) * (math.exp(3 * i / (Kp - 1)) - 1) / (math.exp(3) - 1)
+        assert got[i].item() == pytest.approx(expect, rel=1e-6)
+    assert clip_schedule(1, base, final).tolist() == pytest.approx([final])
+    w = denoise_discount(Kp, 0.99)
+    assert [round(v, 6) for v in w.tolist()] == [round(0.99 ** (Kp - 1 - i), 6) for i in range(Kp)]
+
+
+def test_bc_loss_is_denoising_mse():
+    pol = _policy()
+    obs, a0 = torch.randn(32, 5), torch.rand(32, 4, 2) * 2 - 1
+    g1, g2 = torch.Generator().manual_seed(5), torch.Generator().manual_seed(5)
+    loss = pol.bc_loss(obs, a0, g1)
+    k = torch.randint(0, K, (32,), generator=g2)
+    noise = torch.randn(a0.shape, generator=g2)
+    ab = pol.alphas_cumprod[k].view(-1, 1, 1)
+    expect = ((pol.net(ab.sqrt() * a0 + (1 - ab).sqrt() * noise, k, obs) - noise) ** 2).mean()
+    torch.testing.assert_close(loss, expect)
