@@ -39,3 +39,33 @@ def clipped_policy_loss(new_logp, old_logp, adv, clip):
 
 def normalize(x: torch.Tensor) -> torch.Tensor:
     return (x - x.mean()) / (x.std() + 1e-8) if x.numel() > 1 else x
+
+
+def minibatches(n: int, size: int, epochs: int, generator: torch.Generator):
+    """Yield index tensors of `size` (the last one of an epoch may be smaller) over `epochs` random
+    permutations of range(n). Breaking out of the loop stops all epochs."""
+    for _ in range(epochs):
+        perm = torch.randperm(n, generator=generator)
+        for start in range(0, n, size):
+            yield perm[start:start + size]
+
+
+def chain_step_loss(policy, sc, obs, x, x_next, j, old_logp, adv, clip, timesteps=None,
+                    ref_net=None, beta: float = 0.0):
+    """PPO clip on B stored denoising transitions x -> x_next at sampler steps j (B,), plus
+    beta * closed-form KL to a reference denoiser with the same std: mean((mu - mu_ref)^2 / (2 std^2)).
+    -> (loss, {"pg_loss", "approx_kl", "clipfrac", "kl_ref"})."""
+    new_logp, mean, std = policy.step_logprob(obs, x, x_next, j, sc, timesteps=timesteps)
+    pg, kl, clipfrac = clipped_policy_loss(new_logp, old_logp, adv, clip)
+    loss, kl_ref = pg, torch.zeros(())
+    if beta > 0:
+        ts = policy.timesteps(sc) if timesteps is None else timesteps
+        with torch.no_grad():
+            ref_mean, _ = policy.step_dist(x, ts[j], ts[j + 1], obs, sc, True, ref_net)
+        kl_ref = ((mean - ref_mean) ** 2 / (2 * std**2)).mean()
+        loss = loss + beta * kl_ref
+    return loss, {"pg_loss": pg.item(), "approx_kl": kl.item(), "clipfrac": clipfrac.item(), "kl_ref": kl_ref.item()}
+
+
+def mean_stats(stats: list[dict[str, float]]) -> dict[str, float]:
+    return {k: sum(s[k] for s in stats) / len(stats) for k in stats[0]} if stats else {}

@@ -82,7 +82,9 @@ def pretrain(suite, task: str, spec, family: str, settings: PolicySettings, step
                "seed": seed, "spec": asdict(spec), "settings": asdict(settings)}
     key = stable_hash(key_obj)
     path = cache_dir() / "policies" / suite.name / task / f"{family}-{key}.pt"
-    policy = build_policy(family, settings, spec)
+    with torch.random.fork_rng():  # initial weights depend on the pretraining seed only, never on the caller
+        torch.manual_seed(seed)
+        policy = build_policy(family, settings, spec)
     normalizer = Normalizer.from_episodes(episodes)
     if path.exists():
         blob = torch.load(path, weights_only=False)

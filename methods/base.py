@@ -22,8 +22,11 @@ import torch
 
 from bench.config import Budget
 from bench.data import Normalizer
+from bench.policies.diffusion import SamplerConfig
 from bench.rollout import Counters, StepCollector
 from suites.base import ChunkVecEnv, EnvSpec
+
+EVAL_SAMPLER = SamplerConfig("ddpm")
 
 
 @dataclass
@@ -70,7 +73,13 @@ class Method:
         raise NotImplementedError
 
     def act(self, obs: torch.Tensor, deterministic: bool = True) -> torch.Tensor:
-        raise NotImplementedError
+        """Evaluation actions (normalized chunks). The harness's protocol: diffusion policies sample
+        with DDPM over all K steps (natural std floored at 1e-3, no noise at the last step),
+        Gaussian policies act with their mean. A method overrides this only when its fine-tuned
+        policy is a different sampler (e.g. Neighbor GRPO's ODE); the README says so."""
+        if self.policy == "diffusion":
+            return self.ctx.policy.sample(obs, EVAL_SAMPLER, train=False, generator=self.ctx.generator).actions
+        return self.ctx.policy.sample(obs, self.ctx.generator, deterministic)[0]
 
     def state_dict(self) -> dict[str, Any]:
         """Everything needed to resume fine-tuning (subclasses add optimizers and critics)."""

@@ -17,7 +17,7 @@ import torch
 from bench.advantage import RunningReturnStd
 from bench.policies.diffusion import SamplerConfig
 from bench.policies.nets import Critic
-from bench.ppo import clipped_policy_loss, gae_targets, normalize
+from bench.ppo import chain_step_loss, gae_targets, mean_stats, minibatches, normalize
 from bench.registry import register_method
 from methods.base import Method
 
@@ -112,40 +112,31 @@ class DPPO(Method):
         warmup = self.iteration < cfg.critic_warmup_iters
         self.iteration += 1
 
-        n_pairs = len(obs) * Kp
-        mb = min(cfg.batch_size, n_pairs)
-        stats, stop = [], False
-        for _ in range(cfg.update_epochs):
-            perm = torch.randperm(n_pairs, generator=self.ctx.generator)
-            for start in range(0, n_pairs - mb + 1, mb):
-                p = perm[start:start + mb]
-                e, i = p // Kp, p % Kp
-                v_loss = 0.5 * ((self.critic(obs[e]) - ret[e]) ** 2).mean()
-                if warmup:
-                    pg = kl = cf = torch.zeros(())
-                    loss = cfg.vf_coef * v_loss
-                else:
-                    new_logp, _, _ = self.actor.step_logprob(obs[e], chain[e, i], chain[e, i + 1], i + self.n_frozen,
-                                                             self.sampler)
-                    a = normalize(adv[e]) * self.discount[i]
-                    pg, kl, cf = clipped_policy_loss(new_logp, old_logp[e, i], a, self.clips[i])
-                    loss = pg + cfg.vf_coef * v_loss
-                self.actor_opt.zero_grad(), self.critic_opt.zero_grad()
-                loss.backward()
-                if cfg.max_grad_norm is not None:
-                    torch.nn.utils.clip_grad_norm_(self.actor.net.parameters(), cfg.max_grad_norm)
-                if not warmup:
-                    self.actor_opt.step()
-                self.critic_opt.step()
-                self.ctx.counters.grad_steps += 1
-                stats.append((pg.item(), v_loss.item(), kl.item(), cf.item()))
-                if cfg.target_kl is not None and kl.item() > cfg.target_kl:
-                    stop = True
-                    break
-            if stop:
+        stats = []
+        for p in minibatches(len(obs) * Kp, cfg.batch_size, cfg.update_epochs, self.ctx.generator):
+            e, i = p // Kp, p % Kp  # env-step sample, trained-step index (0 = noisiest)
+            v_loss = 0.5 * ((self.critic(obs[e]) - ret[e]) ** 2).mean()
+            if warmup:
+                loss, st = cfg.vf_coef * v_loss, {"pg_loss": 0.0, "approx_kl": 0.0, "clipfrac": 0.0}
+            else:
+                a = normalize(adv[e]) * self.discount[i]
+                pg, st = chain_step_loss(self.actor, self.sampler, obs[e], chain[e, i], chain[e, i + 1],
+                                         i + self.n_frozen, old_logp[e, i], a, self.clips[i])
+                loss = pg + cfg.vf_coef * v_loss
+            self.actor_opt.zero_grad(), self.critic_opt.zero_grad()
+            loss.backward()
+            if cfg.max_grad_norm is not None:
+                torch.nn.utils.clip_grad_norm_(self.actor.net.parameters(), cfg.max_grad_norm)
+            if not warmup:
+                self.actor_opt.step()
+            self.critic_opt.step()
+            self.ctx.counters.grad_steps += 1
+            stats.append({**st, "v_loss": v_loss.item()})
+            if cfg.target_kl is not None and st["approx_kl"] > cfg.target_kl:
                 break
-        pg, vl, kl, cf = (sum(s[j] for s in stats) / len(stats) for j in range(4))
-        return {"pg_loss": pg, "v_loss": vl, "approx_kl": kl, "clipfrac": cf}
+        out = mean_stats(stats)
+        out.pop("kl_ref", None)
+        return out
 
     def state_dict(self):
         return {"policy": self.actor.state_dict(), "critic": self.critic.state_dict(),

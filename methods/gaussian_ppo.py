@@ -13,7 +13,7 @@ import torch
 
 from bench.advantage import RunningReturnStd
 from bench.policies.nets import Critic
-from bench.ppo import clipped_policy_loss, gae_targets, normalize
+from bench.ppo import clipped_policy_loss, gae_targets, mean_stats, minibatches, normalize
 from bench.registry import register_method
 from methods.base import Method
 
@@ -61,9 +61,6 @@ class GaussianPPO(Method):
         self.collector = ctx.step_collector()
         self.scaler = RunningReturnStd(cfg.n_envs, cfg.gamma) if cfg.reward_scaling else None
 
-    def act(self, obs, deterministic=True):
-        return self.actor.sample(obs, self.ctx.generator, deterministic)[0]
-
     def _rollout_step(self, obs):
         actions, logp = self.actor.sample(obs, self.ctx.generator)
         return actions, {"actions": actions, "logprob": logp}
@@ -75,30 +72,23 @@ class GaussianPPO(Method):
         obs, actions = batch.obs.flatten(0, 1), batch.extras["actions"].flatten(0, 1)
         old_logp, adv, ret = batch.extras["logprob"].flatten(), adv.flatten(), ret.flatten()
 
-        n, mb = len(obs), min(cfg.batch_size, len(obs))
-        stats, stop = [], False
-        for _ in range(cfg.update_epochs):
-            perm = torch.randperm(n, generator=self.ctx.generator)
-            for start in range(0, n - mb + 1, mb):
-                i = perm[start:start + mb]
-                new_logp = self.actor.logprob(self.actor.mean(obs[i]), actions[i])
-                pg, kl, clipfrac = clipped_policy_loss(new_logp, old_logp[i], normalize(adv[i]), cfg.clip)
-                v_loss = 0.5 * ((self.critic(obs[i]) - ret[i]) ** 2).mean()
-                loss = pg + cfg.vf_coef * v_loss - cfg.ent_coef * self.actor.entropy()
-                self.actor_opt.zero_grad(), self.critic_opt.zero_grad()
-                loss.backward()
-                if cfg.max_grad_norm is not None:
-                    torch.nn.utils.clip_grad_norm_(self.actor.parameters(), cfg.max_grad_norm)
-                self.actor_opt.step(), self.critic_opt.step()
-                self.ctx.counters.grad_steps += 1
-                stats.append((pg.item(), v_loss.item(), kl.item(), clipfrac.item()))
-                if cfg.target_kl is not None and kl.item() > cfg.target_kl:
-                    stop = True
-                    break
-            if stop:
+        stats = []
+        for i in minibatches(len(obs), cfg.batch_size, cfg.update_epochs, self.ctx.generator):
+            new_logp = self.actor.logprob(self.actor.mean(obs[i]), actions[i])
+            pg, kl, clipfrac = clipped_policy_loss(new_logp, old_logp[i], normalize(adv[i]), cfg.clip)
+            v_loss = 0.5 * ((self.critic(obs[i]) - ret[i]) ** 2).mean()
+            loss = pg + cfg.vf_coef * v_loss - cfg.ent_coef * self.actor.entropy()
+            self.actor_opt.zero_grad(), self.critic_opt.zero_grad()
+            loss.backward()
+            if cfg.max_grad_norm is not None:
+                torch.nn.utils.clip_grad_norm_(self.actor.parameters(), cfg.max_grad_norm)
+            self.actor_opt.step(), self.critic_opt.step()
+            self.ctx.counters.grad_steps += 1
+            stats.append({"pg_loss": pg.item(), "v_loss": v_loss.item(), "approx_kl": kl.item(),
+                          "clipfrac": clipfrac.item()})
+            if cfg.target_kl is not None and kl.item() > cfg.target_kl:
                 break
-        pg, vl, kl, cf = (sum(s[j] for s in stats) / len(stats) for j in range(4))
-        return {"pg_loss": pg, "v_loss": vl, "approx_kl": kl, "clipfrac": cf, "std": self.actor.std().mean().item()}
+        return {**mean_stats(stats), "std": self.actor.std().mean().item()}
 
     def state_dict(self):
         return {"policy": self.actor.state_dict(), "critic": self.critic.state_dict(),

@@ -152,15 +152,17 @@ class DiffusionPolicy(nn.Module):
 
     def sample(self, obs, sc: SamplerConfig, train: bool = True, generator: torch.Generator | None = None,
                stochastic_mask: np.ndarray | None = None, init_noise: torch.Tensor | None = None,
-               frozen: nn.Module | None = None, n_frozen: int = 0, record_logprob: bool = True) -> Chain:
+               frozen: nn.Module | None = None, n_frozen: int = 0, record_logprob: bool = True,
+               timesteps: torch.Tensor | None = None) -> Chain:
         """Sample action chunks for obs (B, obs_dim), batched over B.
 
         train=True: fine-tuning rollout (std floored at min_sampling_std on stochastic steps, per-step
         log-probs recorded). train=False: evaluation (std floor 1e-3, no noise at the last step).
         stochastic_mask (S,) bool: steps with False are deterministic (mean only, std 0).
         frozen/n_frozen: the first n_frozen steps run `frozen` (DPPO's frozen pretrained copy).
+        timesteps: (S + 1,) a custom descending sequence ending at -1 (e.g. MixGRPO-Flash).
         """
-        ts = self.timesteps(sc).to(obs.device)
+        ts = self.timesteps(sc) if timesteps is None else timesteps
         S, B = len(ts) - 1, obs.shape[0]
         x = init_noise if init_noise is not None else torch.randn(B, *self.shape, generator=generator)
         chain, logps = [x], []
@@ -183,10 +185,11 @@ class DiffusionPolicy(nn.Module):
         chain_t[:, -1] = chain_t[:, -1].clamp(-1, 1)
         return Chain(chain_t[:, -1], chain_t, torch.stack(logps, 1) if logps else None, ts)
 
-    def step_logprob(self, obs, x, x_next, j, sc: SamplerConfig, net: nn.Module | None = None):
+    def step_logprob(self, obs, x, x_next, j, sc: SamplerConfig, net: nn.Module | None = None,
+                     timesteps: torch.Tensor | None = None):
         """Re-score stored transitions under current parameters. obs (B, obs_dim); x, x_next
         (B, Ta, Da); j (B,) sampler-step indices -> (logprob (B,), mean (B, Ta, Da), std)."""
-        ts = self.timesteps(sc).to(obs.device)
+        ts = self.timesteps(sc) if timesteps is None else timesteps
         mean, std = self.step_dist(x, ts[j], ts[j + 1], obs, sc, True, net)
         std_s = torch.clamp(std, min=sc.min_sampling_std)
         return self.gaussian_logprob(x_next, mean, std_s, sc), mean, std_s

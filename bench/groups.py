@@ -1,0 +1,67 @@
+"""Group rollouts for critic-free methods (GRPO family, DLPO): n_groups initial states x G episodes,
+the G envs of a group reset to one identical state through the suite's `reset(state_ids)` contract."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from bench.advantage import group_advantages
+from bench.rollout import EpisodeBatch, PolicyFn, collect_episodes
+
+
+@dataclass
+class GroupBatch:
+    episodes: EpisodeBatch  # (T, N = n_groups * G) padded chunk steps, mask marks real ones
+    scores: np.ndarray  # (n_groups, G) episode scores
+    advantages: np.ndarray  # (n_groups, G)
+    degenerate: np.ndarray  # (n_groups,) bool: zero-variance groups (no signal, advantages 0)
+    diversity: float  # mean over groups of the mean pairwise L2 distance of first action chunks
+
+    @property
+    def step_advantages(self) -> torch.Tensor:
+        """(T, N): each episode's advantage broadcast to its env steps (0 on padding)."""
+        adv = torch.as_tensor(self.advantages.reshape(-1), dtype=torch.float32)
+        return adv[None].expand_as(self.episodes.mask) * self.episodes.mask
+
+    def metrics(self) -> dict[str, float]:
+        return {"score_mean": float(self.scores.mean()), "degenerate_groups": float(self.degenerate.sum()),
+                "diversity": self.diversity}
+
+
+def episode_scores(returns: np.ndarray, successes: np.ndarray, rule: str) -> np.ndarray:
+    """Per-episode score: 'return', 'success', or 'success+return' (success, ties broken by a small
+    multiple of the return)."""
+    if rule == "return":
+        return returns.astype(np.float64)
+    if rule == "success":
+        return successes.astype(np.float64)
+    if rule == "success+return":
+        return successes.astype(np.float64) + 1e-3 * returns
+    raise ValueError(f"unknown score rule {rule!r}; accepted: return, success, success+return")
+
+
+def first_chunk_diversity(first_chunks: torch.Tensor, group_size: int) -> float:
+    """first_chunks (N, Ta, Da) -> mean over groups of the mean pairwise L2 distance within the group."""
+    x = first_chunks.reshape(-1, group_size, first_chunks[0].numel()).double()
+    d = torch.cdist(x, x)  # (n_groups, G, G)
+    G = group_size
+    return float(d.sum((1, 2)).mean() / (G * (G - 1))) if G > 1 else 0.0
+
+
+def group_rollout(ctx, policy_fn: PolicyFn, n_groups: int, group_size: int, iteration: int, score_rule: str,
+                  adv_mode: str = "std", adv_clip: float = 5.0, quasi_p: float = 0.8) -> GroupBatch:
+    """One episode per env; env i of group g starts from the group's state. policy_fn must put the
+    sampled chunks under extras['actions'] (used for the diversity metric)."""
+    if ctx.env.num_envs != n_groups * group_size:
+        raise ValueError(f"env has {ctx.env.num_envs} sub-envs, expected n_groups x group_size = "
+                         f"{n_groups * group_size}")
+    ids = ctx.next_group_states(n_groups, group_size, iteration)
+    eps = collect_episodes(ctx.env, ctx.normalizer, policy_fn, ids, ctx.counters)
+    rule = score_rule if score_rule != "auto" else ctx.spec.score
+    scores = episode_scores(eps.returns, eps.successes, rule).reshape(n_groups, group_size)
+    adv, degenerate = group_advantages(scores, adv_mode, quasi_p, adv_clip)
+    div = first_chunk_diversity(eps.extras["actions"][0], group_size)
+    return GroupBatch(eps, scores, adv, degenerate, div)

@@ -1,0 +1,124 @@
+"""GRPO for diffusion policies (DanceGRPO / Flow-GRPO adapted to episodes; see ALGORITHMS.md §3).
+
+No critic. Each iteration: n_groups initial states x G episodes with a stochastic sampler; each
+episode's score is normalized within its group; the advantage is broadcast to every env step and
+every trained denoising step of that episode; PPO clip per step, averaged over trained steps, plus
+beta x the closed-form KL to the frozen pretrained denoiser.
+Our adaptation: an "image" is an episode; chunks of one episode share its advantage.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+import torch
+
+from bench.groups import group_rollout
+from bench.policies.diffusion import SamplerConfig
+from bench.ppo import chain_step_loss, mean_stats, minibatches
+from bench.registry import register_method
+from methods.base import Method
+
+
+@dataclass(frozen=True)
+class GRPOConfig:
+    n_groups: int = 8  # initial states per iteration
+    group_size: int = 8  # G episodes per initial state (robot GRPO papers: 8)
+    sampler: Literal["ddim", "sde", "ddpm"] = "ddim"  # DDIM eta = 1 by default
+    sampler_steps: int | None = None  # None = K
+    eta: float = 1.0
+    adv_mode: Literal["std", "none", "global_std", "quasi_norm"] = "std"
+    adv_clip: float = 5.0
+    score: Literal["auto", "return", "success", "success+return"] = "auto"  # auto: the suite's score rule
+    clip: float = 0.01  # matches the mean reduction of log-probs (use ~0.2 with "sum")
+    logprob_reduce: Literal["mean", "sum"] = "mean"
+    timestep_fraction: float = 1.0  # random subset of stochastic steps trained per sample (DanceGRPO: 0.6)
+    beta: float = 0.01  # KL to the pretrained reference (Flow-GRPO 0.01-0.04); 0 disables it
+    actor_lr: float = 1e-4
+    update_epochs: int = 2
+    batch_size: int = 4096  # (env step, denoising step) pairs per minibatch
+    max_grad_norm: float | None = 1.0
+    min_sampling_std: float = 0.1
+    min_logprob_std: float = 0.1
+
+
+@register_method("grpo")
+class GRPO(Method):
+    Config = GRPOConfig
+    policy = "diffusion"
+    needs_group_resets = True
+
+    @staticmethod
+    def n_envs(cfg):
+        return cfg.n_groups * cfg.group_size
+
+    def __init__(self, cfg, ctx):
+        super().__init__(cfg, ctx)
+        self.actor = ctx.policy
+        self.reference = self.actor.frozen_copy() if cfg.beta > 0 else None
+        self.sampler = SamplerConfig(cfg.sampler, cfg.sampler_steps, cfg.eta, cfg.min_sampling_std,
+                                     cfg.min_logprob_std, logprob_reduce=cfg.logprob_reduce)
+        self.opt = torch.optim.Adam(self.actor.net.parameters(), lr=cfg.actor_lr)
+        self.iteration = 0
+
+    # --- what the GRPO variants change -------------------------------------------------------
+    def sampling_plan(self) -> tuple[torch.Tensor, np.ndarray]:
+        """-> (timesteps (S + 1,), stochastic mask (S,)): here every step is stochastic."""
+        ts = self.actor.timesteps(self.sampler)
+        return ts, np.ones(len(ts) - 1, bool)
+
+    # --- rollout -> advantages -> loss -> update -------------------------------------------
+    def train_iteration(self):
+        cfg = self.cfg
+        ts, mask = self.sampling_plan()
+        nfe0 = self.actor.nfe
+
+        def policy_fn(obs):
+            out = self.actor.sample(obs, self.sampler, generator=self.ctx.generator, stochastic_mask=mask,
+                                    timesteps=ts)
+            return out.actions, {"actions": out.actions, "chain": out.chain, "logprob": out.logprob}
+
+        batch = group_rollout(self.ctx, policy_fn, cfg.n_groups, cfg.group_size, self.iteration, cfg.score,
+                              cfg.adv_mode, cfg.adv_clip)
+        nfe_rollout = self.actor.nfe - nfe0
+        self.iteration += 1
+
+        m = batch.episodes.mask.flatten()  # real (env step, episode) samples
+        obs = batch.episodes.obs.flatten(0, 1)[m]
+        chain = batch.episodes.extras["chain"].flatten(0, 1)[m]  # (M, S + 1, Ta, Da)
+        old_logp = batch.episodes.extras["logprob"].flatten(0, 1)[m]  # (M, S)
+        adv = batch.step_advantages.flatten()[m]
+        keep = adv != 0  # zero-variance groups carry no signal
+        obs, chain, old_logp, adv = obs[keep], chain[keep], old_logp[keep], adv[keep]
+
+        steps = np.flatnonzero(mask)
+        n_train = max(1, int(round(cfg.timestep_fraction * len(steps))))
+        stats = []
+        if len(obs):
+            # pairs (sample, trained step); each sample gets its own random subset of steps
+            sub = torch.stack([torch.randperm(len(steps), generator=self.ctx.generator)[:n_train]
+                               for _ in range(len(obs))])
+            js = torch.as_tensor(steps)[sub]  # (M, n_train)
+            for p in minibatches(js.numel(), cfg.batch_size, cfg.update_epochs, self.ctx.generator):
+                e, j = p // n_train, js.flatten()[p]
+                loss, st = chain_step_loss(self.actor, self.sampler, obs[e], chain[e, j], chain[e, j + 1], j,
+                                           old_logp[e, j], adv[e], cfg.clip, ts, self.reference, cfg.beta)
+                self.opt.zero_grad()
+                loss.backward()
+                if cfg.max_grad_norm is not None:
+                    torch.nn.utils.clip_grad_norm_(self.actor.net.parameters(), cfg.max_grad_norm)
+                self.opt.step()
+                self.ctx.counters.grad_steps += 1
+                stats.append(st)
+        return {**batch.metrics(), **mean_stats(stats), "trained_steps": float(n_train),
+                "nfe_rollout": float(nfe_rollout), "nfe_update": float(self.actor.nfe - nfe0 - nfe_rollout)}
+
+    def state_dict(self):
+        return {"policy": self.actor.state_dict(), "opt": self.opt.state_dict(), "iteration": self.iteration}
+
+    def load_state_dict(self, state):
+        self.actor.load_state_dict(state["policy"])
+        self.opt.load_state_dict(state["opt"])
+        self.iteration = state["iteration"]

@@ -1,0 +1,81 @@
+"""MixGRPO (Li et al. 2025): GRPO where only a sliding window of w consecutive denoising steps is
+stochastic (SDE) and trained; every other step is the deterministic ODE (DDIM eta = 0).
+
+Window schedules: `progressive` (start advances by `window_stride` every `window_tau` iterations and
+rolls back to 0 past the end), `random` (seeded per iteration), `frozen` (fixed at `window_start`).
+MixGRPO-Flash (`flash=true`): after the window, the remaining ODE steps are integrated with fewer,
+larger DDIM jumps (`flash_compress` of them). The paper uses 2nd-order DPM-Solver++ there; a DDIM
+jump is our variant.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+import torch
+
+from bench.registry import register_method
+from bench.seeding import derive_seed
+from methods.grpo import GRPO, GRPOConfig
+
+
+@dataclass(frozen=True)
+class MixGRPOConfig(GRPOConfig):
+    sampler: Literal["ddim", "sde"] = "ddim"  # outside the window: DDIM eta = 0 (ODE)
+    window_size: int = 4  # w (paper: 4 of 25 steps)
+    window_stride: int = 1  # s
+    window_tau: int = 25  # iterations per window position (paper: 25)
+    window_schedule: Literal["progressive", "random", "frozen"] = "progressive"
+    window_start: int = 0  # for `frozen`
+    flash: bool = False
+    flash_compress: float = 0.4  # fraction of post-window steps kept (paper: 0.4)
+
+
+def window_start(schedule: str, iteration: int, n_steps: int, w: int, stride: int, tau: int, fixed: int,
+                 seed: int) -> int:
+    """First stochastic sampler step of the window at `iteration`, in [0, n_steps - w]."""
+    n_pos = n_steps - w + 1
+    if schedule == "progressive":
+        return (iteration // tau) * stride % n_pos
+    if schedule == "random":
+        return int(np.random.default_rng([seed, iteration]).integers(n_pos))
+    if schedule == "frozen":
+        return min(fixed, n_pos - 1)
+    raise ValueError(f"unknown window schedule {schedule!r}; accepted: progressive, random, frozen")
+
+
+def flash_timesteps(ts: torch.Tensor, end: int, compress: float) -> torch.Tensor:
+    """Keep ts[: end + 1] (through the window); replace the remaining steps by about
+    compress x as many, evenly spaced DDIM jumps ending at -1."""
+    n_post = len(ts) - 1 - end
+    if n_post <= 1:
+        return ts
+    n_new = max(1, int(round(n_post * compress)))
+    tail = np.round(np.linspace(int(ts[end]), -1, n_new + 1)).astype(np.int64)[1:]
+    return torch.cat([ts[: end + 1], torch.as_tensor(tail)])
+
+
+@register_method("mix_grpo")
+class MixGRPO(GRPO):
+    Config = MixGRPOConfig
+
+    def __init__(self, cfg, ctx):
+        super().__init__(cfg, ctx)
+        S = len(self.actor.timesteps(self.sampler)) - 1
+        if not 1 <= cfg.window_size <= S:
+            raise ValueError(f"window_size must be in [1, {S}], got {cfg.window_size}")
+        self.window_seed = derive_seed(ctx.suite.name, ctx.task, ctx.seed, "mix-window")
+
+    def sampling_plan(self):
+        cfg = self.cfg
+        ts = self.actor.timesteps(self.sampler)
+        S, w = len(ts) - 1, cfg.window_size
+        start = window_start(cfg.window_schedule, self.iteration, S, w, cfg.window_stride, cfg.window_tau,
+                             cfg.window_start, self.window_seed)
+        if cfg.flash:
+            ts = flash_timesteps(ts, start + w, cfg.flash_compress)
+        mask = np.zeros(len(ts) - 1, bool)
+        mask[start:start + w] = True
+        return ts, mask

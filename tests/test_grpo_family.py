@@ -1,0 +1,131 @@
+"""GRPO, MixGRPO and Neighbor GRPO: group resets, advantages, window schedule, noise, KL, NFE."""
+
+import numpy as np
+import pytest
+import torch
+
+from bench.advantage import group_advantages
+from bench.groups import first_chunk_diversity
+from bench.trial import TrialSpec, build_method
+from methods.mix_grpo import flash_timesteps, window_start
+from methods.neighbor_grpo import candidate_logits, perturbed_noise
+
+
+@pytest.mark.parametrize("task", ["bandit", "reach"])
+def test_group_members_start_bitwise_identical(task):
+    method, ctx = build_method(TrialSpec("toy", task, "grpo", 0, "smoke"))
+    G = method.cfg.group_size
+    ids = ctx.next_group_states(method.cfg.n_groups, G, iteration=3)
+    obs = ctx.env.reset(ids).reshape(method.cfg.n_groups, G, -1)
+    assert np.array_equal(obs, np.broadcast_to(obs[:, :1], obs.shape))
+    assert len(np.unique(obs[:, 0], axis=0)) == method.cfg.n_groups  # groups differ
+    again = ctx.env.reset(ids).reshape(method.cfg.n_groups, G, -1)
+    assert np.array_equal(obs, again)
+
+
+def test_advantage_modes_match_formulas():
+    rng = np.random.default_rng(0)
+    r = rng.normal(size=(5, 6))
+    r[2] = 1.5  # a zero-variance group
+    c = r - r.mean(1, keepdims=True)
+    adv, degenerate = group_advantages(r, "std", clip=100)
+    assert degenerate.tolist() == [False, False, True, False, False]
+    np.testing.assert_allclose(adv[~degenerate], (c / (r.std(1, keepdims=True) + 1e-8))[~degenerate])
+    assert np.all(adv[2] == 0)
+    np.testing.assert_allclose(group_advantages(r, "none", clip=100)[0], c)
+    np.testing.assert_allclose(group_advantages(r, "global_std", clip=100)[0][~degenerate],
+                               (c / (r.std() + 1e-8))[~degenerate])
+    q2 = group_advantages(r, "quasi_norm", p=2.0, clip=100)[0]
+    np.testing.assert_allclose(q2[~degenerate], adv[~degenerate], rtol=1e-6)
+    q = group_advantages(r, "quasi_norm", p=0.8, clip=100)[0]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        expect = np.sqrt(6) * c / (np.abs(c) ** 0.8).sum(1, keepdims=True) ** (1 / 0.8)
+    np.testing.assert_allclose(q[~degenerate], expect[~degenerate], rtol=1e-6)
+    assert np.abs(group_advantages(r * 100, "none", clip=5.0)[0]).max() <= 5.0
+
+
+def test_mix_grpo_window_schedule():
+    S, w = 20, 4
+    starts = [window_start("progressive", it, S, w, 1, 25, 0, 0) for it in range(0, 25 * 18, 25)]
+    assert starts == list(range(17)) + [0]  # advances every tau iterations, rolls back past the end
+    assert [window_start("progressive", it, S, w, 2, 3, 0, 0) for it in (0, 2, 3, 6, 24, 27)] == [0, 0, 2, 4, 16, 1]
+    assert window_start("frozen", 99, S, w, 1, 25, 5, 0) == 5
+    rand = [window_start("random", it, S, w, 1, 25, 0, 7) for it in range(50)]
+    assert min(rand) >= 0 and max(rand) <= S - w and len(set(rand)) > 5
+    assert rand == [window_start("random", it, S, w, 1, 25, 0, 7) for it in range(50)]
+
+
+def test_mix_grpo_trains_only_the_window():
+    method, ctx = build_method(TrialSpec("toy", "bandit", "mix_grpo", 0, "smoke",
+                                         (("window_tau", "1"), ("window_size", "3"))))
+    for it in range(3):
+        method.iteration = it
+        ts, mask = method.sampling_plan()
+        assert np.flatnonzero(mask).tolist() == [it, it + 1, it + 2]
+        assert len(ts) == 21
+    out = method.train_iteration()
+    assert out["trained_steps"] == 3
+
+
+def test_mix_grpo_flash_compresses_post_window_steps():
+    ts = torch.arange(19, -2, -1)
+    f = flash_timesteps(ts, end=6, compress=0.4)
+    assert f[:7].tolist() == ts[:7].tolist() and f[-1] == -1
+    assert len(f) - 1 == 6 + round(14 * 0.4)
+    assert torch.all(f[1:] < f[:-1])
+
+
+def test_neighbor_noise_keeps_unit_variance():
+    g = torch.Generator().manual_seed(0)
+    base = torch.randn(2000, 4, 3, generator=g)
+    x = perturbed_noise(base, 8, 0.3, g)
+    assert x.shape == (16000, 4, 3)
+    assert abs(x.var().item() - 1) < 0.02 and abs(x.mean().item()) < 0.02
+    within = x.view(2000, 8, -1)
+    corr = torch.corrcoef(torch.stack([within[:, 0].flatten(), within[:, 1].flatten()]))[0, 1]
+    assert abs(corr.item() - 0.91) < 0.02  # members share base noise: corr = 1 - sigma^2
+
+
+def test_neighbor_candidate_softmax_masks_dead_members():
+    pred = torch.zeros(2, 2, 1)
+    cands = torch.tensor([0.0, 1.0, 2.0]).view(1, 3, 1, 1).expand(2, 3, 2, 1)  # every element at distance 0, 1, 2
+    alive = torch.tensor([[True, True, False], [True, True, True]])
+    lp = candidate_logits(pred, cands, alive, temperature=1.0, reduce="mean")
+    assert lp[0, 2] < -1e8
+    torch.testing.assert_close(lp[0, :2].exp(), torch.softmax(torch.tensor([0.0, -1.0]), 0))
+    torch.testing.assert_close(lp[1].exp(), torch.softmax(torch.tensor([0.0, -1.0, -4.0]), 0))
+
+
+def test_grpo_kl_zero_at_reference_then_positive():
+    method, ctx = build_method(TrialSpec("toy", "bandit", "grpo", 0, "smoke", (("beta", "0.05"),)))
+    obs = torch.randn(32, ctx.spec.obs_dim)
+    x = torch.randn(32, *method.actor.shape)
+    ts = method.actor.timesteps(method.sampler)
+    j = torch.arange(32) % 20
+
+    def kl():
+        with torch.no_grad():
+            m, s = method.actor.step_dist(x, ts[j], ts[j + 1], obs, method.sampler)
+            r, _ = method.actor.step_dist(x, ts[j], ts[j + 1], obs, method.sampler, True, method.reference)
+            s = s.clamp(min=0.1)
+            return (((m - r) ** 2) / (2 * s**2)).mean().item()
+
+    assert kl() == 0.0
+    out = method.train_iteration()
+    assert out["kl_ref"] >= 0
+    assert kl() > 0
+
+
+def test_nfe_per_iteration_mix_and_neighbor_cheaper_than_grpo():
+    nfe = {}
+    for name in ("grpo", "mix_grpo", "neighbor_grpo"):
+        method, ctx = build_method(TrialSpec("toy", "bandit", name, 0, "smoke"))
+        out = method.train_iteration()
+        nfe[name] = out["nfe_rollout"] + out["nfe_update"]
+    assert nfe["mix_grpo"] < nfe["grpo"] and nfe["neighbor_grpo"] < nfe["grpo"]
+
+
+def test_diversity_metric():
+    x = torch.zeros(4, 1, 2)
+    x[1, 0, 0] = 3.0  # group 0: distance 3 between its two members; group 1 identical
+    assert first_chunk_diversity(x, 2) == pytest.approx(1.5)
