@@ -15,8 +15,8 @@ def gae(rewards, values, next_values, terminated, ended, gamma: float, lam: floa
     the lambda recursion at episode boundaries. Returns (advantages, returns), each (T, N).
     """
     T = rewards.shape[0]
-    not_term = (~terminated).float()
-    not_end = (~ended).float()
+    not_term = (~terminated).to(rewards.dtype)
+    not_end = (~ended).to(rewards.dtype)
     deltas = rewards + gamma * next_values * not_term - values
     adv = torch.zeros_like(rewards)
     last = torch.zeros_like(rewards[0])
@@ -50,6 +50,13 @@ class RunningReturnStd:
             self.ret = self.ret * (1 - ended[t])
         self._update(rets)
         return rewards / np.sqrt(self.var + self.eps)
+
+    def state_dict(self) -> dict:
+        return {"ret": torch.as_tensor(self.ret), "count": self.count, "mean": self.mean, "var": self.var}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.ret = state["ret"].numpy().copy()
+        self.count, self.mean, self.var = state["count"], state["mean"], state["var"]
 
 
 def group_advantages(scores: np.ndarray, mode: str = "std", p: float = 0.8, clip: float = 5.0,

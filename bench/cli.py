@@ -42,6 +42,8 @@ def _parser() -> argparse.ArgumentParser:
     rep = sub.add_parser("report", help="regenerate the leaderboard from results")
     rep.add_argument("--results", default="results")
     rep.add_argument("--out", default="reports")
+    rep.add_argument("--reps", default="2000", help="bootstrap replicates per interval (default 2000)")
+    rep.add_argument("--seed", default="0", help="seed of the bootstrap resampling (default 0)")
 
     dem = sub.add_parser("demos", help="build and cache demonstrations, print their quality")
     dem.add_argument("--suite", required=True)
@@ -100,11 +102,13 @@ def cmd_run(args) -> int:
     seeds = _positive_int(args.seeds, "--seeds") if args.seeds is not None else budget.seeds
     if args.workers is not None and args.workers < 1:
         raise UserError(f"--workers must be a positive integer, got {args.workers}")
+    if args.threads < 1:
+        raise UserError(f"--threads must be a positive integer, got {args.threads}")
     if args.gpus_per_trial < 0:
         raise UserError("--gpus-per-trial must be >= 0")
     suite.check_available()
     grid = build_grid(args.suite, tasks, methods, seeds, args.budget, parse_sets(args.sets), args.threads)
-    if args.gpus_per_trial > 0 and args.scheduler == "serial":
+    if args.gpus_per_trial > 0 and (args.scheduler == "serial" or not args.ray_address):  # this machine's GPUs
         import torch
 
         if not torch.cuda.is_available():
@@ -120,8 +124,13 @@ def cmd_report(args) -> None:
 
     if not Path(args.results).is_dir():
         raise UserError(f"results directory {args.results!r} does not exist; run `bench run` first or pass --results")
-    out = generate(Path(args.results), Path(args.out))
-    print(f"wrote {out['markdown']} and {out['html']}")
+    reps = _positive_int(args.reps, "--reps")
+    try:
+        seed = int(args.seed)
+    except ValueError:
+        raise UserError(f"--seed must be an integer, got {args.seed!r}") from None
+    out = generate(Path(args.results), Path(args.out), reps=reps, seed=seed)
+    print(f"wrote {out['markdown']}, {out['html']}, {out['csv']}, {out['json']} and {out['figures']}/")
 
 
 def cmd_demos(args) -> None:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import difflib
 import hashlib
 import json
 import types
@@ -108,9 +109,9 @@ def apply_overrides(cfg: Any, overrides: dict[str, Any], strict: bool = True, pr
     for key, value in overrides.items():
         if key not in names:
             if strict:
-                close = [n for n in names if n.startswith(key[:3])]
+                close = difflib.get_close_matches(key, sorted(names), n=1)
                 raise UserError(
-                    f"unknown setting {prefix}{key!r} for {type(cfg).__qualname__}; "
+                    f"unknown setting {prefix + key!r} for {type(cfg).__qualname__}; "
                     f"accepted: {', '.join(sorted(names))}" + (f" (did you mean {close[0]!r}?)" if close else "")
                 )
             continue

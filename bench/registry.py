@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import difflib
 import importlib
+import os
 import pkgutil
 from importlib.metadata import entry_points
 from typing import Any
@@ -41,6 +42,10 @@ class Registry:
         for info in pkgutil.iter_modules(pkg.__path__):
             if not info.name.startswith("_") and info.name != "base":
                 importlib.import_module(f"{self._package}.{info.name}")
+        # Plug-in modules named in $DIFFRL_BENCH_PLUGINS (comma-separated) register without packaging;
+        # Ray workers inherit the variable, so they see the same registry as the driver.
+        for mod in filter(None, (m.strip() for m in os.environ.get("DIFFRL_BENCH_PLUGINS", "").split(","))):
+            importlib.import_module(mod)
         for ep in entry_points(group=self._group):
             obj = ep.load()
             if isinstance(obj, type) and getattr(obj, "name", None) not in self._items:

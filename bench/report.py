@@ -1,187 +1,277 @@
-"""`bench report`: leaderboard (Markdown + one self-contained HTML), learning curves, CSV of numbers.
+"""`bench report`: leaderboard.md, one self-contained leaderboard.html, figures/ (PNG + SVG), aggregates.csv/.json.
 
-Scores are the suites' normalized scores of each trial's *final* evaluation (not best-so-far).
-Intervals over seeds are 95% Student-t intervals of the mean.
+Statistics (bench/stats.py, rules in bench/analysis.py): final-evaluation normalized scores, per (suite, budget)
+a (runs x tasks) matrix per method; IQM, mean, median and optimality gap with 95% stratified-bootstrap
+percentile CIs; performance profiles; probability of improvement; IQM curves against env steps, wall-clock
+and NFE. Ranks only where IQM intervals separate. The same results, reps and seed give byte-identical files,
+apart from the one "Generated <timestamp>" line of leaderboard.md and leaderboard.html.
 """
 
 from __future__ import annotations
 
 import base64
 import html
-import io
 import json
+import math
+import re
 from datetime import UTC, datetime
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
-from scipy import stats
 
+from bench import analysis, stats
 from bench import results as res
 from bench.errors import UserError
 
-
-def mean_ci(x: np.ndarray, level: float = 0.95) -> tuple[float, float, float]:
-    """x (n,) -> (mean, low, high); for n = 1 the interval is the point."""
-    x = np.asarray(x, dtype=np.float64)
-    m = float(x.mean())
-    if len(x) < 2:
-        return m, m, m
-    half = float(stats.t.ppf(0.5 + level / 2, len(x) - 1) * x.std(ddof=1) / np.sqrt(len(x)))
-    return m, m - half, m + half
+Cell = str | tuple[str, float]  # text, or (text, sort key)
+Table = tuple[list[str], list[list[Cell]]]
 
 
-def final_scores(df: pd.DataFrame) -> pd.DataFrame:
-    """One row per ok trial: its last evaluation."""
-    ok = df[df["status"] == "ok"]
-    return ok.sort_values("eval_index").groupby("trial_id", sort=True).tail(1)
+def _ci(t: tuple[float, float, float], nd: int = 1) -> Cell:
+    p, lo, hi = t
+    return (f"{p:.{nd}f} [{lo:.{nd}f}, {hi:.{nd}f}]", p)
 
 
-def per_task_table(final: pd.DataFrame) -> pd.DataFrame:
-    rows = []
-    for (suite, task, method, budget), g in final.groupby(["suite", "task", "method", "budget"], sort=True):
-        m, lo, hi = mean_ci(g["normalized_score"].to_numpy())
-        rows.append({"suite": suite, "task": task, "method": method, "budget": budget, "seeds": len(g),
-                     "score": m, "ci_low": lo, "ci_high": hi,
-                     "success_rate": g["success_rate"].mean(), "return_mean": g["return_mean"].mean(),
-                     "env_steps": int(g["env_steps"].mean()), "nfe": float(g["nfe"].mean())})
-    return pd.DataFrame(rows)
+def _num(v: float, nd: int = 2) -> Cell:
+    return (f"{v:.{nd}f}", v) if isinstance(v, float) and math.isfinite(v) else str(v)
 
 
-def leaderboard(final: pd.DataFrame) -> pd.DataFrame:
-    """Per suite and method: mean over tasks of the per-seed normalized score, CI over seeds."""
-    rows = []
-    for (suite, method, budget), g in final.groupby(["suite", "method", "budget"], sort=True):
-        per_seed = g.groupby("seed")["normalized_score"].mean().to_numpy()
-        m, lo, hi = mean_ci(per_seed)
-        rows.append({"suite": suite, "method": method, "budget": budget, "tasks": g["task"].nunique(),
-                     "seeds": len(per_seed), "score": m, "ci_low": lo, "ci_high": hi})
-    board = pd.DataFrame(rows)
-    if len(board):
-        board = board.sort_values(["suite", "score"], ascending=[True, False], kind="stable")
-        board["rank"] = _ranks(board)
-    return board
+def _slug(text: str) -> str:
+    return re.sub(r"[^A-Za-z0-9._-]+", "-", str(text))
 
 
-def _ranks(board: pd.DataFrame) -> list[str]:
-    """Rank k where the CI separates a method from all better ones; '=' marks a tie by overlap."""
-    out = []
-    for _, g in board.groupby("suite", sort=False):
-        rank, prev_low = 0, None
-        for _, row in g.iterrows():
-            if prev_low is None or row["ci_high"] < prev_low:
-                rank += 1
-                out.append(str(rank))
-                prev_low = row["ci_low"]
-            else:
-                out.append(f"={rank}")
-                prev_low = min(prev_low, row["ci_low"])
-    return out
+def aggregate_table(r: dict) -> Table:
+    g, agg, ranks = r["group"], r["aggregates"], r["ranks"]
+    names = sorted(agg, key=lambda m: (-agg[m]["iqm"][0], m))
+    rows = [[(ranks[m], int(ranks[m].lstrip("="))), m, str(len(g.tasks)), str(len(g.seeds[m])),
+             _ci(agg[m]["iqm"]), _ci(agg[m]["mean"]), _ci(agg[m]["median"]), _ci(agg[m]["optimality_gap"])]
+            for m in names]
+    return ["rank (IQM)", "method", "tasks", "runs/task", "IQM", "mean", "median", "optimality gap"], rows
 
 
-def _curve_figure(df: pd.DataFrame, suite: str, task: str) -> bytes:
+def task_table(r: dict) -> Table:
+    rows = [[d["task"], d["method"], str(d["seeds"]), _ci((d["score"], d["ci_low"], d["ci_high"])),
+             _num(d["success_rate"]), _num(d["return_mean"], 3), _num(d["env_steps"], 0), _num(d["nfe"], 0),
+             _num(d["wall_s"], 1)] for d in r["per_task"].to_dict("records")]
+    return ["task", "method", "seeds", "mean score [95% CI]", "success rate", "return", "env steps", "nfe",
+            "wall s"], rows
+
+
+def poi_table(r: dict) -> Table:
+    names = sorted(r["group"].matrices)
+    rows = [[x] + ["—" if x == y else _ci(r["poi"][(x, y)], 2) for y in names] for x in names]
+    return ["P(row > column)"] + names, rows
+
+
+def _records_table(recs: list[dict], cols: list[str]) -> Table:
+    return cols, [[str(d[c]) for c in cols] for d in recs]
+
+
+def failed_table(df: pd.DataFrame) -> Table:
+    f = df[df["status"] != "ok"].sort_values("trial_id", kind="stable")
+    rows = [[r.suite, r.budget, r.task, r.method, str(r.seed), str(r.status), (str(r.error or "").strip()
+             .splitlines() or [""])[-1][:200]] for r in f.itertuples(index=False)]
+    return ["suite", "budget", "task", "method", "seed", "status", "error (last line)"], rows
+
+
+def provenance(df: pd.DataFrame, reps: int, seed: int) -> list[tuple[str, str]]:
     import matplotlib
+    import scipy
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(5.2, 3.4), dpi=100)
-    ok = df[(df["status"] == "ok") & (df["suite"] == suite) & (df["task"] == task)]
-    for method, g in ok.groupby("method", sort=True):
-        pts = g.groupby("eval_index").agg(steps=("env_steps", "mean"), **{"s": ("normalized_score", list)})
-        ms = np.array([mean_ci(np.array(v)) for v in pts["s"]])
-        ax.plot(pts["steps"], ms[:, 0], label=method)
-        ax.fill_between(pts["steps"], ms[:, 1], ms[:, 2], alpha=0.2)
-    ax.set_xlabel("env steps")
-    ax.set_ylabel("normalized score")
-    ax.set_title(f"{suite} / {task}")
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", metadata={"Software": None})
-    plt.close(fig)
-    return buf.getvalue()
-
-
-def _fmt(df: pd.DataFrame) -> pd.DataFrame:
-    out = df.copy()
-    for c in out.columns:
-        if out[c].dtype.kind == "f":
-            out[c] = out[c].map(lambda v: f"{v:.2f}")
-    return out
+    metas = [json.loads(m) for m in sorted(df["meta"].dropna().unique())]
+    versions: dict[str, set] = {}
+    for m in metas:
+        for k, v in (m.get("versions") or {}).items():
+            versions.setdefault(k, set()).add(str(v))
+    budgets = sorted({json.dumps(m["budget_spec"], sort_keys=True) for m in metas if "budget_spec" in m})
+    done = df["finished_at"].dropna().astype(str)
+    status = df.drop_duplicates("trial_id")["status"].value_counts().sort_index()
+    return [
+        ("trials", f"{df['trial_id'].nunique()} ({', '.join(f'{k}: {v}' for k, v in status.items())})"),
+        ("budgets", "; ".join(budgets) or ", ".join(sorted(df["budget"].unique()))),
+        ("git revisions", ", ".join(sorted({m.get("git_rev") or "?" for m in metas})) or "?"),
+        ("versions", "; ".join(f"{k} {'/'.join(sorted(v))}" for k, v in sorted(versions.items())) or "?"),
+        ("hardware", "; ".join(sorted({str(m.get("hardware", "?")) for m in metas})) or "?"),
+        ("evaluation rule", "; ".join(sorted({str(m["eval_rule"]) for m in metas if "eval_rule" in m})) or "?"),
+        ("trials finished", f"{done.min()} to {done.max()}" if len(done) else "?"),
+        ("statistics", f"stratified bootstrap, {reps} replicates, seed {seed}, 95% percentile intervals; "
+                       f"optimality gap at gamma = {stats.GAMMA:g}; profiles at {analysis.TAU_POINTS} thresholds"),
+        ("curves", f"each run interpolated piecewise-linearly onto {analysis.GRID_POINTS} points evenly spaced "
+                   "from the smallest first x to the largest last x among a method's runs; a run holds its final "
+                   "score after its last evaluation; wall-clock counted from each run's first evaluation"),
+        ("report libraries", f"numpy {np.__version__}, scipy {scipy.__version__}, pandas {pd.__version__}, "
+                             f"matplotlib {matplotlib.__version__}"),
+    ]
 
 
-def _md_table(df: pd.DataFrame) -> str:
-    if not len(df):
+def _text(c: Cell) -> str:
+    return c[0] if isinstance(c, tuple) else c
+
+
+def md_table(t: Table) -> str:
+    cols, rows = t
+    if not rows:
         return "_none_\n"
-    df = _fmt(df)
-    lines = ["| " + " | ".join(df.columns) + " |", "|" + "---|" * len(df.columns)]
-    lines += ["| " + " | ".join(str(v) for v in row) + " |" for row in df.itertuples(index=False)]
+    esc = lambda s: str(s).replace("|", "\\|")  # noqa: E731
+    lines = ["| " + " | ".join(map(esc, cols)) + " |", "|" + "---|" * len(cols)]
+    lines += ["| " + " | ".join(esc(_text(c)) for c in row) + " |" for row in rows]
     return "\n".join(lines) + "\n"
 
 
-def _html_table(df: pd.DataFrame, tid: str) -> str:
-    if not len(df):
+def html_table(t: Table, tid: str) -> str:
+    cols, rows = t
+    if not rows:
         return "<p><em>none</em></p>"
-    df = _fmt(df)
-    head = "".join(f"<th onclick=\"sortTable('{tid}',{i})\">{html.escape(str(c))}</th>"
-                   for i, c in enumerate(df.columns))
-    body = "".join("<tr>" + "".join(f"<td>{html.escape(str(v))}</td>" for v in row) + "</tr>"
-                   for row in df.itertuples(index=False))
-    return f"<table id='{tid}' class='sortable'><thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>"
+    head = "".join(f"<th onclick=\"sortTable('{tid}',{i})\">{html.escape(c)}</th>" for i, c in enumerate(cols))
+
+    def td(c: Cell) -> str:
+        if isinstance(c, tuple):
+            return f"<td data-v=\"{c[1]!r}\">{html.escape(c[0])}</td>"
+        return f"<td>{html.escape(c)}</td>"
+
+    body = "".join("<tr>" + "".join(td(c) for c in row) + "</tr>" for row in rows)
+    return f"<table id=\"{tid}\" class=\"sortable\"><thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>"
 
 
 SORT_JS = """function sortTable(id,c){const t=document.getElementById(id),b=t.tBodies[0],r=[...b.rows];
 const d=t.dataset.dir===String(c)?-1:1;t.dataset.dir=d===1?String(c):'';
-r.sort((x,y)=>{const a=x.cells[c].innerText,z=y.cells[c].innerText,na=parseFloat(a),nz=parseFloat(z);
-return d*((isNaN(na)||isNaN(nz))?a.localeCompare(z):na-nz)});r.forEach(e=>b.appendChild(e));}"""
+const k=e=>{const x=e.cells[c];return x.dataset.v!==undefined?parseFloat(x.dataset.v):x.innerText};
+r.sort((x,y)=>{const a=k(x),z=k(y);return d*((typeof a==='number'&&typeof z==='number')?a-z:
+String(a).localeCompare(String(z)))});r.forEach(e=>b.appendChild(e));}"""
+CSS = """body{font-family:sans-serif;margin:2em;max-width:1400px;color:#222}
+table{border-collapse:collapse;margin:.6em 0}
+td,th{border:1px solid #ccc;padding:3px 8px;font-size:13px}th{background:#eee;cursor:pointer}
+tbody tr:nth-child(even){background:#f8f8f8}figure{display:inline-block;margin:.5em;vertical-align:top}
+img{max-width:100%}figcaption{font-size:12px;color:#555}"""
+INTRO = ("Score: normalized score of each trial's final evaluation (not best-so-far), 0-100. Per (suite, budget), "
+         "IQM, mean, median and optimality gap over a (runs x tasks) matrix per method, with 95% "
+         "stratified-bootstrap CIs (runs resampled within each task). Ranks by IQM, only where the CIs "
+         "separate ('=k': CIs overlap). P(X > Y): Mann-Whitney U / (n m) averaged over tasks, ties count 1/2.")
 
 
-def generate(results_dir: Path, out_dir: Path) -> dict[str, Path]:
+def _sections(df: pd.DataFrame, result: dict, figs: dict[str, dict[str, tuple[bytes, bytes]]]) -> list[tuple]:
+    """The report as (kind, payload) items: ("h2"|"h3"|"p", text), ("table", Table, id), ("figs", [(name, png)])."""
+    out: list[tuple] = []
+    for i, r in enumerate(result["groups"]):
+        g = r["group"]
+        out.append(("h2", f"{g.label}"))
+        out.append(("p", f"Tasks: {', '.join(g.tasks)}. Methods: {', '.join(g.methods)}."))
+        out += [("h3", "Aggregates"), ("table", aggregate_table(r), f"agg{i}")]
+        few = sorted(m for m, s in g.seeds.items() if len(s) < analysis.MIN_CLAIM_SEEDS)
+        if few:
+            out.append(("p", f"Fewer than {analysis.MIN_CLAIM_SEEDS} runs per task ({', '.join(few)}): indicative "
+                              "only, not enough for a leaderboard claim."))
+        if g.excluded:
+            out += [("p", "Left out of the aggregates:"),
+                    ("table", _records_table(g.excluded, ["method", "reason"]), f"excl{i}")]
+        if g.dropped:
+            out += [("p", "Runs dropped from the aggregates (kept in the per-task table):"),
+                    ("table", _records_table(g.dropped, ["task", "method", "seed", "reason"]), f"drop{i}")]
+        out += [("h3", "Probability of improvement"), ("table", poi_table(r), f"poi{i}"),
+                ("h3", "Per task"), ("table", task_table(r), f"task{i}"),
+                ("h3", "Missing runs"), ("p", "(task, method) cells with fewer finished seeds than the group's seeds."),
+                ("table", _records_table(g.missing, ["task", "method", "seeds", "expected", "missing_seeds",
+                                                     "reason"]), f"miss{i}"),
+                ("h3", "Figures"), ("figs", [(n, p) for n, (p, _) in figs[i].items()])]
+    out += [("h2", "Failed trials"), ("table", failed_table(df), "failed")]
+    sup = result["superseded"]
+    if len(sup):
+        out += [("h2", "Superseded trials (same cell, another config hash; the last finished one is used)"),
+                ("table", _records_table(sup.astype(str).to_dict("records"), list(sup.columns)), "superseded")]
+    return out
+
+
+def render_md(sections: list[tuple], prov: list[tuple[str, str]], stamp: str) -> str:
+    md = ["# diffrl-bench leaderboard", "", f"Generated {stamp}", "", INTRO, ""]
+    for item in sections:
+        kind = item[0]
+        if kind in ("h2", "h3"):
+            md += ["#" * int(kind[1]) + " " + item[1], ""]
+        elif kind == "p":
+            md += [item[1], ""]
+        elif kind == "table":
+            md += [md_table(item[1])]
+        elif kind == "figs":
+            md += [f"![{n}](figures/{n}.png) ([SVG](figures/{n}.svg))" for n, _ in item[1]] or ["_none_"]
+            md += [""]
+    md += ["## Provenance", ""] + [f"- {k}: {v}" for k, v in prov]
+    return "\n".join(md) + "\n"
+
+
+def render_html(sections: list[tuple], prov: list[tuple[str, str]], stamp: str) -> str:
+    body = [f"<h1>diffrl-bench leaderboard</h1>\n<p>Generated {html.escape(stamp)}</p>",
+            f"<p>{html.escape(INTRO)} Click a column header to sort.</p>"]
+    for item in sections:
+        kind = item[0]
+        if kind in ("h2", "h3", "p"):
+            body.append(f"<{kind}>{html.escape(item[1])}</{kind}>")
+        elif kind == "table":
+            body.append(html_table(item[1], item[2]))
+        elif kind == "figs":
+            body.append("".join(f"<figure><img alt=\"{html.escape(n)}\" src=\"data:image/png;base64,"
+                                f"{base64.b64encode(p).decode()}\"><figcaption>{html.escape(n)}</figcaption></figure>"
+                                for n, p in item[1]) or "<p><em>none</em></p>")
+    body.append("<h2>Provenance</h2><ul>" + "".join(f"<li>{html.escape(k)}: {html.escape(v)}</li>"
+                                                     for k, v in prov) + "</ul>")
+    return ("<!doctype html>\n<html><head><meta charset=\"utf-8\"><title>diffrl-bench leaderboard</title>\n"
+            f"<style>{CSS}</style>\n<script>{SORT_JS}</script></head><body>\n" + "\n".join(body) + "\n</body></html>\n")
+
+
+def _json_safe(v):
+    if isinstance(v, float) and not math.isfinite(v):
+        return None
+    if isinstance(v, np.integer):
+        return int(v)
+    if isinstance(v, np.floating):
+        return _json_safe(float(v))
+    return v
+
+
+def write_numbers(out_dir: Path, result: dict, reps: int, seed: int) -> None:
+    rows = analysis.long_rows(result)
+    cols = ["section", "suite", "budget", "method", "versus", "task", "metric", "x", "estimate", "ci_low", "ci_high",
+            "n_runs", "n_tasks"]
+    frame = pd.DataFrame(rows, columns=cols)
+    frame.to_csv(out_dir / "aggregates.csv", index=False, float_format="%.10g")
+    groups = [{"suite": r["group"].suite, "budget": r["group"].budget, "tasks": r["group"].tasks,
+               "methods": r["group"].methods, "seeds_used": r["group"].seeds, "ranks_iqm": r["ranks"],
+               "excluded": r["group"].excluded, "dropped": r["group"].dropped, "missing": r["group"].missing}
+              for r in result["groups"]]
+    doc = {"settings": {"reps": reps, "seed": seed, "level": stats.LEVEL, "gamma": stats.GAMMA,
+                        "bootstrap": "stratified over runs within tasks; percentile intervals",
+                        "grid_points": analysis.GRID_POINTS, "tau_points": analysis.TAU_POINTS},
+           "groups": groups, "rows": [{k: _json_safe(v) for k, v in row.items()} for row in rows]}
+    (out_dir / "aggregates.json").write_text(json.dumps(doc, indent=1, sort_keys=True, default=_json_safe) + "\n")
+
+
+def generate(results_dir: Path, out_dir: Path, reps: int = stats.DEFAULT_REPS,
+             seed: int = stats.DEFAULT_SEED) -> dict[str, Path]:
+    """Write the report for one results directory; -> {"markdown", "html", "csv", "json", "figures"} paths."""
+    if int(reps) < 1:
+        raise UserError(f"--reps must be a positive integer, got {reps}")
     df = res.load(Path(results_dir))
     if not len(df):
         raise UserError(f"no results in {results_dir}; run `bench run` first or pass --results DIR")
     out_dir = Path(out_dir)
-    (out_dir / "figures").mkdir(parents=True, exist_ok=True)
-    final = final_scores(df)
-    tasks_tbl, board = per_task_table(final), leaderboard(final)
-    failed = df[df["status"] != "ok"][["suite", "task", "method", "seed", "budget", "error"]].copy()
-    failed["error"] = failed["error"].map(lambda e: str(e).splitlines()[0] if e else "")
-    meta = json.loads(df["meta"].dropna().iloc[0]) if df["meta"].notna().any() else {}
-    prov = {"git revisions": ", ".join(sorted({json.loads(m).get("git_rev", "") or "?" for m in df["meta"].dropna()})),
-            "budgets": ", ".join(sorted(df["budget"].unique())), "versions": json.dumps(meta.get("versions", {})),
-            "hardware": meta.get("hardware", "?"), "trials": str(df["trial_id"].nunique())}
-    figs = {}
-    for suite, task in sorted(set(zip(df["suite"], df["task"]))):
-        png = _curve_figure(df, suite, task)
-        name = f"curve_{suite}_{task}.png"
-        (out_dir / "figures" / name).write_bytes(png)
-        figs[name] = png
-    tasks_tbl.to_csv(out_dir / "per_task.csv", index=False)
-    board.to_csv(out_dir / "leaderboard.csv", index=False)
+    fig_dir = out_dir / "figures"
+    fig_dir.mkdir(parents=True, exist_ok=True)
+    result = analysis.analyze(df, int(reps), int(seed))
+
+    from bench.plots import group_figures
+
+    figs = []
+    for r in result["groups"]:
+        prefix = f"{_slug(r['group'].suite)}_{_slug(r['group'].budget)}_"
+        named = {prefix + n: v for n, v in group_figures(r).items()}
+        for n, (png, svg) in named.items():
+            (fig_dir / f"{n}.png").write_bytes(png)
+            (fig_dir / f"{n}.svg").write_bytes(svg)
+        figs.append(named)
+    write_numbers(out_dir, result, int(reps), int(seed))
+    sections, prov = _sections(df, result, figs), provenance(df, int(reps), int(seed))
     stamp = datetime.now(UTC).isoformat(timespec="seconds")
-
-    md = ["# diffrl-bench leaderboard", "", f"Generated {stamp}.", "",
-          "Final-evaluation normalized score (success rate x 100, or D4RL-style normalized return), "
-          "mean over tasks per seed, 95% t-interval over seeds. Ranks only where intervals separate.", "",
-          "## Leaderboard", "", _md_table(board), "## Per task", "", _md_table(tasks_tbl),
-          "## Failed trials", "", _md_table(failed), "## Learning curves", ""]
-    md += [f"![{n}](figures/{n})" for n in figs]
-    md += ["", "## Provenance", ""] + [f"- {k}: {v}" for k, v in prov.items()]
-    (out_dir / "leaderboard.md").write_text("\n".join(md) + "\n")
-
-    imgs = "".join(f"<figure><img alt='{n}' src='data:image/png;base64,{base64.b64encode(p).decode()}'>"
-                   f"<figcaption>{n}</figcaption></figure>" for n, p in figs.items())
-    page = f"""<!doctype html><html><head><meta charset="utf-8"><title>diffrl-bench leaderboard</title>
-<style>body{{font-family:sans-serif;margin:2em;max-width:1200px}}table{{border-collapse:collapse;margin:1em 0}}
-td,th{{border:1px solid #ccc;padding:3px 8px;font-size:13px}}th{{background:#eee;cursor:pointer}}
-figure{{display:inline-block;margin:0.5em}}</style><script>{SORT_JS}</script></head><body>
-<h1>diffrl-bench leaderboard</h1><p>Generated {stamp}. Final-evaluation normalized score, mean over tasks per
-seed, 95% t-interval over seeds; ranks only where intervals separate. Click a header to sort.</p>
-<h2>Leaderboard</h2>{_html_table(board, "board")}<h2>Per task</h2>{_html_table(tasks_tbl, "tasks")}
-<h2>Failed trials</h2>{_html_table(failed, "failed")}<h2>Learning curves</h2>{imgs}
-<h2>Provenance</h2><ul>{"".join(f"<li>{html.escape(k)}: {html.escape(v)}</li>" for k, v in prov.items())}</ul>
-</body></html>"""
-    (out_dir / "leaderboard.html").write_text(page)
-    return {"markdown": out_dir / "leaderboard.md", "html": out_dir / "leaderboard.html"}
+    (out_dir / "leaderboard.md").write_text(render_md(sections, prov, stamp))
+    (out_dir / "leaderboard.html").write_text(render_html(sections, prov, stamp))
+    return {"markdown": out_dir / "leaderboard.md", "html": out_dir / "leaderboard.html",
+            "csv": out_dir / "aggregates.csv", "json": out_dir / "aggregates.json", "figures": fig_dir}

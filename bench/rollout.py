@@ -49,9 +49,13 @@ class StepCollector:
 
     def __init__(self, env: ChunkVecEnv, normalizer: Normalizer, counters: Counters):
         self.env, self.normalizer, self.counters = env, normalizer, counters
-        self.obs = self._norm(env.reset())
-        self._ret = np.zeros(env.num_envs)
-        self._succ = np.zeros(env.num_envs, bool)
+        self.restart()
+
+    def restart(self) -> None:
+        """Start fresh episodes in every env (at trial segment boundaries; see TrialContext)."""
+        self.obs = self._norm(self.env.reset())
+        self._ret = np.zeros(self.env.num_envs)
+        self._succ = np.zeros(self.env.num_envs, bool)
 
     def _norm(self, obs: np.ndarray) -> torch.Tensor:
         return self.normalizer.obs(torch.as_tensor(obs, dtype=torch.float32))

@@ -7,13 +7,13 @@ from __future__ import annotations
 import os
 import subprocess
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from datetime import UTC, datetime
 from pathlib import Path
 
 from bench import results as res
 from bench.errors import UserError
-from bench.trial import TrialSpec, config_hash, run_trial, validate_spec
+from bench.trial import TrialSpec, checkpoint_path, config_hash, run_trial, validate_spec
 
 
 def git_revision() -> str:
@@ -59,6 +59,14 @@ def _check_overrides_used(grid: list[TrialSpec], overrides: dict[str, str]) -> N
         if rest and head not in methods and head != "policy":
             raise UserError(f"--set {key}: {head!r} is not a selected method; prefix with one of "
                             f"{', '.join(sorted(methods))} or 'policy'")
+        if rest and head in methods:
+            mine = {f.name for f in fields(METHODS.get(head).Config)}
+            if rest not in mine:
+                import difflib
+
+                close = difflib.get_close_matches(rest, mine, n=1)
+                raise UserError(f"--set {key}: method {head!r} has no setting {rest!r}"
+                                + (f"; did you mean '{head}.{close[0]}'?" if close else "; see `bench list --json`"))
 
 
 @dataclass
@@ -84,6 +92,8 @@ def run_sweep(grid: list[TrialSpec], results_dir: Path, scheduler: str = "ray", 
     with res.ResultsLock(results_dir):
         table = res.load(results_dir)
         done_ids = res.completed_ids(table)
+        ckpt_dir = str(results_dir / ".checkpoints")
+        grid = [replace(s, checkpoint_dir=ckpt_dir) for s in grid]
         hashes = {s: config_hash(s) for s in grid}
         todo = [s for s in grid if res.trial_id({**s.__dict__, "config_hash": hashes[s]}) not in done_ids]
         log(f"{len(grid)} trials: {len(grid) - len(todo)} already done, {len(todo)} to run "
@@ -102,9 +112,17 @@ def run_sweep(grid: list[TrialSpec], results_dir: Path, scheduler: str = "ray", 
             stamp = datetime.now(UTC).isoformat(timespec="seconds")
             table = res.merge(table, res.records_to_frame(result, hashes[result["spec"]], stamp))
             res.write(results_dir, table)
+            ckpt = checkpoint_path(result["spec"], hashes[result["spec"]])
+            if ckpt is not None:
+                ckpt.unlink(missing_ok=True)  # only after its rows are safely on disk
             secs = result["records"][-1]["wall_s"] if result["records"] else result.get("wall_s", 0.0)
             first_err = result["error"].splitlines()[0] if result["error"] else ""
-            log(prog.line(result["spec"].label, "ok" if ok else f"FAILED: {first_err}", secs))
+            status = "ok" if ok else f"FAILED: {first_err}"
+            if result.get("resumed_at") is not None:
+                status += f", resumed from its checkpoint at env step {result['resumed_at']}"
+            if result["meta"].get("attempts", 1) > 1:
+                status += f", attempt {result['meta']['attempts']}"
+            log(prog.line(result["spec"].label, status, secs))
 
         if scheduler == "serial":
             for spec in todo:
@@ -115,6 +133,34 @@ def run_sweep(grid: list[TrialSpec], results_dir: Path, scheduler: str = "ray", 
         else:
             raise UserError(f"unknown scheduler {scheduler!r}; accepted: ray, serial")
         return {"total": len(grid), "ran": len(todo), "failed": prog.failed}
+
+
+def _probe_address(address: str, timeout: float = 3.0) -> None:
+    """Fail in seconds, not after Ray's minute of retries, when nothing listens at host:port."""
+    import socket
+
+    if address in ("auto", "local"):
+        return
+    hostport = address.split("://", 1)[-1].rstrip("/")
+    host, _, port = hostport.rpartition(":")
+    if not host or not port.isdigit():
+        raise UserError(f"--ray-address {address!r} is not HOST:PORT (or ray://HOST:PORT, or auto)")
+    hosts = [host]
+    if host in ("localhost", "127.0.0.1", "::1"):  # Ray connects to the node's own IP for these
+        try:
+            import ray.util
+
+            hosts.append(ray.util.get_node_ip_address())
+        except Exception:
+            pass
+    for h in hosts:
+        try:
+            socket.create_connection((h, int(port)), timeout=timeout).close()
+            return
+        except OSError:
+            continue
+    raise UserError(f"cannot reach Ray cluster at --ray-address {address} (nothing listens there); "
+                    "check the address or omit it to start a local instance")
 
 
 def _run_ray(todo, rev, workers, address, gpus, on_result, prog, max_retries: int = 2):
@@ -129,6 +175,7 @@ def _run_ray(todo, rev, workers, address, gpus, on_result, prog, max_retries: in
         if started:
             kwargs = {"include_dashboard": False, "log_to_driver": False, "configure_logging": False}
             if address:
+                _probe_address(address)
                 try:
                     ray.init(address=address, **kwargs)
                 except Exception as exc:
@@ -140,20 +187,25 @@ def _run_ray(todo, rev, workers, address, gpus, on_result, prog, max_retries: in
         if gpus > 0 and avail.get("GPU", 0) < gpus:
             raise UserError(f"--gpus-per-trial {gpus} requested but the Ray cluster has {avail.get('GPU', 0)} GPUs; "
                             "use --gpus-per-trial 0 on CPU-only machines")
-        remote = ray.remote(num_cpus=todo[0].threads, num_gpus=gpus, max_retries=max_retries)(run_trial)
-        pending = {}
-        for spec in todo:
-            pending[remote.remote(spec, rev)] = spec
+        # Retries are the driver's, not Ray's, so that each is counted and recorded with the trial.
+        # run_trial never raises: an exception here means the worker process or its node died; the
+        # retry resumes from the trial's last checkpoint when the checkpoint directory is shared.
+        remote = ray.remote(num_cpus=todo[0].threads, num_gpus=gpus, max_retries=0)(run_trial)
+        pending = {remote.remote(spec, rev): (spec, 1) for spec in todo}
         prog.running = min(len(todo), int(avail.get("CPU", 1)))
         while pending:
             ready, _ = ray.wait(list(pending), num_returns=1)
             for ref in ready:
-                spec = pending.pop(ref)
+                spec, attempt = pending.pop(ref)
                 try:
                     result = ray.get(ref)
-                except Exception as exc:  # worker died beyond its retries
+                except Exception as exc:
+                    if attempt <= max_retries:
+                        pending[remote.remote(spec, rev)] = (spec, attempt + 1)
+                        continue
                     result = {"spec": spec, "status": "failed", "records": [], "meta": {},
-                              "error": f"{type(exc).__name__}: {exc}"}
+                              "error": f"worker lost {attempt} times; last: {type(exc).__name__}: {exc}"}
+                result["meta"]["attempts"] = attempt
                 on_result(result)
     finally:
         if started and ray.is_initialized():

@@ -4,10 +4,13 @@ schedule -> records. Runs the same in-process (serial) or inside a Ray worker.""
 from __future__ import annotations
 
 import math
+import os
 import platform
+import random
 import time
 import traceback
 from dataclasses import asdict, dataclass, fields
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -24,6 +27,7 @@ from bench.seeding import derive_seed, seed_everything
 from methods.base import TrialContext
 
 TIMING_COLUMNS = ("wall_s", "finished_at")  # the only columns that differ between identical runs
+VOLATILE_COLUMNS = TIMING_COLUMNS + ("attempts",)  # ... and between runs where Ray lost a worker
 
 
 @dataclass(frozen=True)
@@ -36,6 +40,7 @@ class TrialSpec:
     overrides: tuple[tuple[str, str], ...] = ()  # raw --set items (k, method.k, policy.k), sorted
     threads: int = 1
     device: str = "cpu"
+    checkpoint_dir: str = ""  # where the trial checkpoints at every evaluation ("" = never)
 
     @property
     def label(self) -> str:
@@ -65,10 +70,11 @@ def resolve_config(method_cls, suite, budget: Budget, overrides: dict[str, str],
         cfg = apply_overrides(cfg, method_cls.presets.get(key, {}))
     cfg = apply_overrides(cfg, {k: v for k, v in budget.rollout.items() if k in names})
     user = {k: v for k, v in overrides.items() if strict or k in names}
-    init = apply_overrides(cfg, user, strict=strict).__dict__.get("init")
+    prefix = f"{method_cls.name}."
+    init = apply_overrides(cfg, user, strict=strict, prefix=prefix).__dict__.get("init")
     if init and f"init:{init}" in method_cls.presets:
         cfg = apply_overrides(cfg, method_cls.presets[f"init:{init}"])
-    return apply_overrides(cfg, user, strict=strict, prefix=f"{method_cls.name}.")
+    return apply_overrides(cfg, user, strict=strict, prefix=prefix)
 
 
 def policy_settings(suite, task: str, policy_overrides: dict[str, str]) -> PolicySettings:
@@ -92,9 +98,9 @@ def run_trial(spec: TrialSpec, git_rev: str = "") -> dict[str, Any]:
     t0 = time.perf_counter()
     meta = {"versions": versions(), "git_rev": git_rev, "hardware": f"{platform.machine()} {spec.threads} thread(s)"}
     try:
-        records, more = _run(spec, t0)
+        records, more, resumed = _run(spec, t0)
         meta.update(more)
-        return {"spec": spec, "status": "ok", "records": records, "meta": meta, "error": ""}
+        return {"spec": spec, "status": "ok", "records": records, "meta": meta, "error": "", "resumed_at": resumed}
     except Exception as exc:  # a failing trial is recorded, never fatal to the sweep
         err = f"{type(exc).__name__}: {exc}\n{traceback.format_exc()}"
         return {"spec": spec, "status": "failed", "records": [], "meta": meta, "error": err,
@@ -117,11 +123,10 @@ def config_hash(spec: TrialSpec) -> str:
                         "spec": asdict(suite.spec(spec.task))})
 
 
-def _run(spec: TrialSpec, t0: float):
+def _build(spec: TrialSpec):
     torch.set_num_threads(spec.threads)
     suite, method_cls, budget, cfg, settings = trial_config(spec)
     env_spec = suite.spec(spec.task)
-    chash = config_hash(spec)
     gen = seed_everything(derive_seed(spec.suite, spec.task, spec.method, spec.seed, "torch"))
 
     from_scratch = getattr(cfg, "init", "pretrained") == "scratch"
@@ -135,12 +140,28 @@ def _run(spec: TrialSpec, t0: float):
             budget.demo_episodes, derive_seed(spec.suite, spec.task, spec.seed, "pretrain"))
     counters = Counters()
     env = suite.make_env(spec.task, method_cls.n_envs(cfg), derive_seed(spec.suite, spec.task, spec.seed, "env"))
+    ctx = TrialContext(suite, spec.task, env_spec, budget, spec.seed, env, normalizer, policy, gen, counters,
+                       derive_seed(spec.suite, spec.task, spec.seed, "groups"), not from_scratch,
+                       env_seed=derive_seed(spec.suite, spec.task, spec.seed, "env"))
+    method = method_cls(cfg, ctx)
+    return method, ctx, cfg, settings, pre_info
+
+
+def build_method(spec: TrialSpec):
+    """The method of a trial, set up exactly as run_trial sets it up (config, seeds, pretrained or fresh
+    policy, training env) but not yet fine-tuned. -> (method, ctx); the caller closes ctx.env."""
+    method, ctx, *_ = _build(spec)
+    return method, ctx
+
+
+def _run(spec: TrialSpec, t0: float):
+    chash = config_hash(spec)
+    method, ctx, cfg, settings, pre_info = _build(spec)
+    suite, env_spec, budget = ctx.suite, ctx.spec, ctx.budget
+    policy, normalizer, counters, env = ctx.policy, ctx.normalizer, ctx.counters, ctx.env
     n_eval = min(budget.eval_episodes, getattr(suite, "max_eval_envs", 64))
     eval_env = suite.make_env(spec.task, n_eval, derive_seed(spec.suite, spec.task, "eval-env"))
     eval_ids = derive_seed(spec.suite, spec.task, "eval") + np.arange(budget.eval_episodes)
-    ctx = TrialContext(suite, spec.task, env_spec, budget, spec.seed, env, normalizer, policy, gen, counters,
-                       derive_seed(spec.suite, spec.task, spec.seed, "groups"), not from_scratch)
-    method = method_cls(cfg, ctx)
     eval_gen = torch.Generator()
     records: list[dict[str, Any]] = []
     nfe_eval = 0
@@ -164,8 +185,19 @@ def _run(spec: TrialSpec, t0: float):
             "eval_episodes": len(rets), "metrics": {k: float(v) for k, v in metrics.items()},
         })
 
-    evaluate_now(0, {})
-    next_eval, iteration = budget.eval_every, 0
+    ckpt = checkpoint_path(spec, chash)
+    saved = load_checkpoint(ckpt, method, ctx) if ckpt else None
+    if saved is None:
+        evaluate_now(0, {})
+        next_eval, iteration = budget.eval_every, 0
+        ctx.begin_segment(0)
+        if ckpt:
+            save_checkpoint(ckpt, method, ctx, records, next_eval, iteration, nfe_eval, time.perf_counter() - t0)
+    else:
+        records, next_eval, iteration, nfe_eval = saved["records"], saved["next_eval"], saved["iteration"], \
+            saved["nfe_eval"]
+        t0 = time.perf_counter() - saved["wall_s"]
+        ctx.begin_segment(len(records) - 1)
     while counters.env_steps < budget.env_steps:
         metrics = method.train_iteration()
         iteration += 1
@@ -176,10 +208,47 @@ def _run(spec: TrialSpec, t0: float):
             evaluate_now(iteration, metrics)
             while next_eval <= counters.env_steps:
                 next_eval += budget.eval_every
+            ctx.begin_segment(len(records) - 1)
+            if ckpt:
+                save_checkpoint(ckpt, method, ctx, records, next_eval, iteration, nfe_eval, time.perf_counter() - t0)
     env.close(), eval_env.close()
     meta = {"config_hash": chash, "config": asdict(cfg), "policy_settings": asdict(settings),
             "pretrain": pre_info, "eval_rule": suite.eval_rule, "budget_spec": asdict(budget)}
-    return records, meta
+    return records, meta, (None if saved is None else saved["counters"]["env_steps"])
+
+
+def checkpoint_path(spec: TrialSpec, chash: str) -> Path | None:
+    if not spec.checkpoint_dir:
+        return None
+    key = stable_hash([spec.suite, spec.task, spec.method, spec.seed, spec.budget, chash], n=20)
+    return Path(spec.checkpoint_dir) / f"{key}.pt"
+
+
+def save_checkpoint(path: Path, method, ctx, records, next_eval, iteration, nfe_eval, wall_s) -> None:
+    """Everything the trial loop needs to continue bit for bit from this evaluation point; atomic."""
+    state = {"method": method.state_dict(), "generator": ctx.generator.get_state(),
+             "counters": dict(vars(ctx.counters)), "records": records, "next_eval": next_eval,
+             "iteration": iteration, "nfe_eval": nfe_eval, "wall_s": wall_s, "nfe": ctx.policy.nfe,
+             "rng": (torch.get_rng_state(), np.random.get_state(), random.getstate())}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    torch.save(state, tmp)
+    os.replace(tmp, path)
+
+
+def load_checkpoint(path: Path, method, ctx) -> dict | None:
+    if not path.exists():
+        return None
+    try:
+        state = torch.load(path, weights_only=False)
+    except Exception:  # a checkpoint torn by a crash is ignored: the trial restarts from scratch
+        return None
+    method.load_state_dict(state["method"])
+    ctx.generator.set_state(state["generator"])
+    vars(ctx.counters).update(state["counters"])
+    ctx.policy.nfe = state["nfe"]
+    torch.set_rng_state(state["rng"][0]), np.random.set_state(state["rng"][1]), random.setstate(state["rng"][2])
+    return state
 
 
 def validate_spec(spec: TrialSpec) -> None:

@@ -14,7 +14,8 @@ Everything else (budgets, seeding, evaluation, results) belongs to the harness.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import copy
+from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
 import numpy as np
@@ -24,6 +25,7 @@ from bench.config import Budget
 from bench.data import Normalizer
 from bench.policies.diffusion import SamplerConfig
 from bench.rollout import Counters, StepCollector
+from bench.seeding import derive_seed
 from suites.base import ChunkVecEnv, EnvSpec
 
 EVAL_SAMPLER = SamplerConfig("ddpm")
@@ -45,9 +47,21 @@ class TrialContext:
     counters: Counters
     group_state_seed: int  # base for the state ids of group rollouts
     pretrained: bool = True
+    env_seed: int = 0
+    collectors: list[StepCollector] = field(default_factory=list)
 
     def step_collector(self) -> StepCollector:
-        return StepCollector(self.env, self.normalizer, self.counters)
+        col = StepCollector(self.env, self.normalizer, self.counters)
+        self.collectors.append(col)
+        return col
+
+    def begin_segment(self, k: int) -> None:
+        """Training is cut into segments at evaluation points: each starts fresh episodes from an
+        RNG seeded by (env seed, k). A trial resumed from the checkpoint taken at a segment boundary
+        therefore continues exactly as the uninterrupted trial does."""
+        self.env.reseed(derive_seed(self.env_seed, "segment", k))
+        for col in self.collectors:
+            col.restart()
 
     def next_group_states(self, n_groups: int, group_size: int, iteration: int) -> np.ndarray:
         """(n_groups * group_size,) state ids: G consecutive envs share one initial state."""
@@ -82,8 +96,25 @@ class Method:
         return self.ctx.policy.sample(obs, self.ctx.generator, deterministic)[0]
 
     def state_dict(self) -> dict[str, Any]:
-        """Everything needed to resume fine-tuning (subclasses add optimizers and critics)."""
-        return {"policy": self.ctx.policy.state_dict()}
+        """Everything needed to resume fine-tuning, collected generically: every attribute that has
+        a state_dict() (networks, optimizers, reward scalers), plus plain numbers and tensors
+        (iteration counters). Configs, the context and collectors are rebuilt, not saved."""
+        out: dict[str, Any] = {"policy": self.ctx.policy.state_dict()}
+        for k, v in vars(self).items():
+            if k in ("ctx", "cfg") or v is self.ctx.policy:
+                continue
+            if hasattr(v, "state_dict") and hasattr(v, "load_state_dict"):
+                out[k] = v.state_dict()
+            elif isinstance(v, (bool, int, float, torch.Tensor)):
+                out[k] = v
+        return out
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        self.ctx.policy.load_state_dict(state["policy"])
+        state = copy.deepcopy(state)
+        self.ctx.policy.load_state_dict(state.pop("policy"))
+        for k, v in state.items():
+            cur = getattr(self, k)
+            if hasattr(cur, "load_state_dict"):
+                cur.load_state_dict(v)
+            else:
+                setattr(self, k, v)

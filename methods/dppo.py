@@ -137,15 +137,3 @@ class DPPO(Method):
         out = mean_stats(stats)
         out.pop("kl_ref", None)
         return out
-
-    def state_dict(self):
-        return {"policy": self.actor.state_dict(), "critic": self.critic.state_dict(),
-                "actor_opt": self.actor_opt.state_dict(), "critic_opt": self.critic_opt.state_dict(),
-                "iteration": self.iteration}
-
-    def load_state_dict(self, state):
-        self.actor.load_state_dict(state["policy"])
-        self.critic.load_state_dict(state["critic"])
-        self.actor_opt.load_state_dict(state["actor_opt"])
-        self.critic_opt.load_state_dict(state["critic_opt"])
-        self.iteration = state["iteration"]

@@ -89,13 +89,3 @@ class GaussianPPO(Method):
             if cfg.target_kl is not None and kl.item() > cfg.target_kl:
                 break
         return {**mean_stats(stats), "std": self.actor.std().mean().item()}
-
-    def state_dict(self):
-        return {"policy": self.actor.state_dict(), "critic": self.critic.state_dict(),
-                "actor_opt": self.actor_opt.state_dict(), "critic_opt": self.critic_opt.state_dict()}
-
-    def load_state_dict(self, state):
-        self.actor.load_state_dict(state["policy"])
-        self.critic.load_state_dict(state["critic"])
-        self.actor_opt.load_state_dict(state["actor_opt"])
-        self.critic_opt.load_state_dict(state["critic_opt"])

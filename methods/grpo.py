@@ -114,11 +114,3 @@ class GRPO(Method):
                 stats.append(st)
         return {**batch.metrics(), **mean_stats(stats), "trained_steps": float(n_train),
                 "nfe_rollout": float(nfe_rollout), "nfe_update": float(self.actor.nfe - nfe0 - nfe_rollout)}
-
-    def state_dict(self):
-        return {"policy": self.actor.state_dict(), "opt": self.opt.state_dict(), "iteration": self.iteration}
-
-    def load_state_dict(self, state):
-        self.actor.load_state_dict(state["policy"])
-        self.opt.load_state_dict(state["opt"])
-        self.iteration = state["iteration"]

@@ -148,11 +148,3 @@ class NeighborGRPO(Method):
                 stats.append({"pg_loss": loss.item(), "approx_kl": kl.item(), "clipfrac": cf.item()})
         return {**batch.metrics(), **mean_stats(stats), "items": float(len(items)),
                 "nfe_rollout": float(nfe_rollout), "nfe_update": float(self.actor.nfe - nfe0 - nfe_rollout)}
-
-    def state_dict(self):
-        return {"policy": self.actor.state_dict(), "opt": self.opt.state_dict(), "iteration": self.iteration}
-
-    def load_state_dict(self, state):
-        self.actor.load_state_dict(state["policy"])
-        self.opt.load_state_dict(state["opt"])
-        self.iteration = state["iteration"]

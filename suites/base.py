@@ -60,6 +60,10 @@ class ChunkVecEnv(ABC):
     @abstractmethod
     def reset(self, state_ids: np.ndarray | None = None) -> np.ndarray: ...
 
+    def reseed(self, seed: int) -> None:
+        """Restart the RNG that draws fresh initial states (at trial segment boundaries)."""
+        self._rng = np.random.default_rng(seed)
+
     @abstractmethod
     def step_chunk(self, actions: np.ndarray) -> ChunkStep:
         """actions: (n_envs, act_steps, act_dim) in the env's own action units."""

@@ -81,6 +81,18 @@ class Chain:
     timesteps: torch.Tensor  # (S + 1,) long, t_S = -1
 
 
+@dataclass
+class NoiseChain:
+    """A train-mode chain computed from given noises (`DiffusionPolicy.chain_from_noise`)."""
+
+    actions: torch.Tensor  # (B, Ta, Da) x0 clamped to [-1, 1]: the executed chunk
+    x0: torch.Tensor  # (B, Ta, Da) unclamped final latent (what the last step's log-prob scores)
+    chain: torch.Tensor  # (B, S + 1, Ta, Da) latents x_{t_0} .. x_{t_S} (unclamped)
+    last_mean: torch.Tensor  # (B, Ta, Da) mean of the last step, a function of every earlier step
+    last_std: torch.Tensor  # (B, Ta, Da) its std, floored at min_sampling_std
+    timesteps: torch.Tensor  # (S + 1,)
+
+
 @dataclass(frozen=True)
 class DiffusionConfig:
     denoising_steps: int = 20  # K
@@ -184,6 +196,34 @@ class DiffusionPolicy(nn.Module):
         chain_t = torch.stack(chain, 1)
         chain_t[:, -1] = chain_t[:, -1].clamp(-1, 1)
         return Chain(chain_t[:, -1], chain_t, torch.stack(logps, 1) if logps else None, ts)
+
+    def draw_noise(self, B: int, sc: SamplerConfig, generator: torch.Generator | None = None,
+                   timesteps: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """Pre-sample every noise of one train-mode chain: x_init (B, Ta, Da) ~ N(0, I) and per-step
+        z (B, S, Ta, Da) ~ N(0, I) clamped to +-noise_clip (as `sample` clamps its step noise)."""
+        S = len(self.timesteps(sc) if timesteps is None else timesteps) - 1
+        x_init = torch.randn(B, *self.shape, generator=generator)
+        z = torch.randn(B, S, *self.shape, generator=generator).clamp(-sc.noise_clip, sc.noise_clip)
+        return x_init, z
+
+    def chain_from_noise(self, obs, x_init, noise, sc: SamplerConfig,
+                         timesteps: torch.Tensor | None = None) -> NoiseChain:
+        """The fine-tuning sampler as a deterministic map of its noises (NCDPO): x_{t_0} = x_init,
+        x_{t_{j+1}} = mean_theta(x_{t_j}, s) + max(std_j, min_sampling_std) z_j for every step j.
+        Differentiable through every step (the autograd graph is kept unless called under no_grad /
+        inference_mode). obs (B, obs_dim); x_init (B, Ta, Da); noise (B, S, Ta, Da)."""
+        ts = self.timesteps(sc) if timesteps is None else timesteps
+        S, B = len(ts) - 1, obs.shape[0]
+        if noise.shape[1] != S:
+            raise ValueError(f"noise has {noise.shape[1]} steps, the sampler {S}")
+        x, chain = x_init, [x_init]
+        mean = std = x_init
+        for j in range(S):
+            mean, std = self.step_dist(x, ts[j].expand(B), ts[j + 1].expand(B), obs, sc)
+            std = torch.clamp(std, min=sc.min_sampling_std)
+            x = mean + std * noise[:, j]
+            chain.append(x)
+        return NoiseChain(x.clamp(-1, 1), x, torch.stack(chain, 1), mean, std, ts)
 
     def step_logprob(self, obs, x, x_next, j, sc: SamplerConfig, net: nn.Module | None = None,
                      timesteps: torch.Tensor | None = None):

@@ -1,0 +1,222 @@
+"""From the results table to score matrices, curves and every number `bench report` shows.
+
+Rules (written into the report):
+- A trial's score is the normalized score of its *final* evaluation (the last eval_index), never best-so-far.
+- Trials are compared within a (suite, budget) group. If the same (suite, budget, task, method, seed) appears
+  under several config hashes, the last finished trial is used and the others are listed as superseded.
+- A method's score matrix needs the same runs on every task: it uses the seeds that finished on *every* task of
+  the group. Runs of other seeds are listed as dropped; a method with no score on some task is left out of the
+  aggregates (listed, with the reason). The per-task table uses every finished seed of its cell.
+- Curves: each run's curve (normalized score at its evaluation points against env steps, wall-clock seconds, or
+  `nfe`) is interpolated piecewise-linearly onto GRID_POINTS points evenly spaced from the smallest first x to the
+  largest last x among the method's runs; a run holds its final score after its last evaluation (its budget is
+  spent). Wall-clock seconds count from each run's first evaluation (the pretrained policy), so setup and
+  pretraining time, which the pretraining cache makes uneven, is left out. Evaluation points without a score
+  are skipped.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import pandas as pd
+
+from bench import stats
+
+AXES = {"env_steps": "env steps", "wall_s": "wall-clock seconds after the first evaluation",
+        "nfe": "NFE (training forward passes per sample)"}
+GRID_POINTS = 32
+TAU_POINTS = 101
+MIN_CLAIM_SEEDS = 5  # ALGORITHMS.md section 8: >= 5 seeds for a leaderboard claim
+
+
+@dataclass
+class Group:
+    """The runs of one (suite, budget): matrices (R_m, T) of the methods in the aggregates, and what was left out."""
+
+    suite: str
+    budget: str
+    tasks: list[str]
+    methods: list[str]
+    matrices: dict[str, np.ndarray] = field(default_factory=dict)
+    seeds: dict[str, list[int]] = field(default_factory=dict)
+    excluded: list[dict] = field(default_factory=list)
+    dropped: list[dict] = field(default_factory=list)
+    missing: list[dict] = field(default_factory=list)
+
+    @property
+    def label(self) -> str:
+        return f"{self.suite} / {self.budget}"
+
+
+def final_rows(df: pd.DataFrame) -> tuple[pd.DataFrame, pd.DataFrame]:
+    """-> (one row per ok trial with its last evaluation, superseded trials)."""
+    ok = df[(df["status"] == "ok") & (df["eval_index"] >= 0)]
+    last = ok.sort_values(["trial_id", "eval_index"], kind="stable").groupby("trial_id", sort=True).tail(1)
+    cell = ["suite", "budget", "task", "method", "seed"]
+    last = last.sort_values(cell + ["finished_at", "trial_id"], kind="stable")
+    dup = last.duplicated(cell, keep="last")
+    superseded = last.loc[dup, cell + ["config_hash", "finished_at"]].reset_index(drop=True)
+    return last[~dup].reset_index(drop=True), superseded
+
+
+def build_groups(df: pd.DataFrame, final: pd.DataFrame) -> list[Group]:
+    groups = []
+    for (suite, budget), g in df.groupby(["suite", "budget"], sort=True):
+        tasks, methods = sorted(g["task"].unique()), sorted(g["method"].unique())
+        grp = Group(suite, budget, tasks, methods)
+        f = final[(final["suite"] == suite) & (final["budget"] == budget)]
+        scored = f[f["normalized_score"].notna()]
+        failed = g[g["status"] != "ok"]
+        expected = sorted(int(s) for s in g["seed"].unique())
+        by_cell = {k: v for k, v in scored.groupby(["task", "method"], sort=True)}
+        for task in tasks:
+            for method in methods:
+                have = set(by_cell[(task, method)]["seed"].astype(int)) if (task, method) in by_cell else set()
+                lack = [s for s in expected if s not in have]
+                if not lack:
+                    continue
+                fail = set(failed[(failed["task"] == task) & (failed["method"] == method)]["seed"].astype(int))
+                noscore = set(f[(f["task"] == task) & (f["method"] == method)]["seed"].astype(int)) - have
+                why = ["failed" if s in fail else "finished without a score" if s in noscore else "not run"
+                       for s in lack]
+                grp.missing.append({"suite": suite, "budget": budget, "task": task, "method": method,
+                                    "seeds": len(have), "expected": len(expected),
+                                    "missing_seeds": " ".join(map(str, lack)),
+                                    "reason": ", ".join(f"{s}: {w}" for s, w in zip(lack, why))})
+        for method in methods:
+            per_task = {t: by_cell[(t, method)] for t in tasks if (t, method) in by_cell}
+            if len(per_task) < len(tasks):
+                gone = [t for t in tasks if t not in per_task]
+                grp.excluded.append({"method": method, "reason": f"no finished run on task(s) {', '.join(gone)}"})
+                continue
+            common = sorted(set.intersection(*(set(v["seed"].astype(int)) for v in per_task.values())))
+            for t, v in per_task.items():
+                for s in sorted(set(v["seed"].astype(int)) - set(common)):
+                    grp.dropped.append({"task": t, "method": method, "seed": s,
+                                        "reason": "this seed did not finish on every task of the group"})
+            if not common:
+                grp.excluded.append({"method": method, "reason": "no seed finished on every task"})
+                continue
+            mat = np.empty((len(common), len(tasks)))
+            for j, t in enumerate(tasks):
+                v = per_task[t].set_index("seed")["normalized_score"]
+                mat[:, j] = v.loc[common].to_numpy(dtype=np.float64)
+            grp.matrices[method], grp.seeds[method] = mat, common
+        groups.append(grp)
+    return groups
+
+
+def run_curves(df: pd.DataFrame, final: pd.DataFrame) -> dict[str, dict[str, np.ndarray]]:
+    """-> {trial_id: {"score": (P,), "env_steps": (P,), "wall_s": (P,), "nfe": (P,)}} for the trials in `final`."""
+    rows = df[df["trial_id"].isin(set(final["trial_id"])) & df["normalized_score"].notna()]
+    rows = rows.sort_values(["trial_id", "eval_index"], kind="stable")
+    ids = rows["trial_id"].to_numpy()
+    starts = np.flatnonzero(np.r_[True, ids[1:] != ids[:-1]]) if len(ids) else np.array([], dtype=int)
+    bounds = list(zip(starts, list(starts[1:]) + [len(ids)]))
+    cols = {c: rows[c].to_numpy(dtype=np.float64) for c in ["normalized_score", *AXES]}
+    out = {}
+    for a, b in bounds:
+        c = {"score": cols["normalized_score"][a:b], **{ax: cols[ax][a:b] for ax in AXES}}
+        c["wall_s"] = c["wall_s"] - c["wall_s"][0]
+        out[ids[a]] = c
+    return out
+
+
+def _curve_matrix(runs: list[list[dict]], axis: str) -> tuple[np.ndarray, np.ndarray]:
+    """runs[r][t] = a run's curve -> (grid (G,), scores (G, R, T)) on the common grid."""
+    flat = [c for row in runs for c in row]
+    grid = stats.common_grid([c[axis] for c in flat], GRID_POINTS)
+    out = np.empty((len(grid), len(runs), len(runs[0])))
+    for r, row in enumerate(runs):
+        for t, c in enumerate(row):
+            out[:, r, t] = stats.interpolate(c[axis], c["score"], grid)
+    return grid, out
+
+
+def analyze(df: pd.DataFrame, reps: int, seed: int) -> dict:
+    """Everything the report shows, as plain tables and arrays."""
+    final, superseded = final_rows(df)
+    groups = build_groups(df, final)
+    curves = run_curves(df, final)
+    tid = {(r.suite, r.budget, r.task, r.method, int(r.seed)): r.trial_id
+           for r in final[["suite", "budget", "task", "method", "seed", "trial_id"]].itertuples(index=False)}
+    out = {"groups": [], "superseded": superseded}
+    for grp in groups:
+        lab = (grp.suite, grp.budget)
+        agg = stats.interval_estimates(grp.matrices, reps=reps, seed=seed, label=lab)
+        poi = stats.improvement_matrix(grp.matrices, reps=reps, seed=seed, label=lab)
+        allv = np.concatenate([m.ravel() for m in grp.matrices.values()]) if grp.matrices else np.zeros(1)
+        taus = np.linspace(min(0.0, np.floor(allv.min())), max(100.0, np.ceil(allv.max())), TAU_POINTS)
+        prof = {m: stats.performance_profile_ci(x, taus, reps, stats.stream_seed(seed, lab, m, "profile"))
+                for m, x in sorted(grp.matrices.items())}
+        eff = {}
+        for axis in AXES:
+            for m in sorted(grp.matrices):
+                runs = [[curves[tid[(grp.suite, grp.budget, t, m, s)]] for t in grp.tasks] for s in grp.seeds[m]]
+                grid, mat = _curve_matrix(runs, axis)
+                eff[(axis, m)] = (grid, *stats.curve_ci(mat, stats.iqm, reps,
+                                                        stats.stream_seed(seed, lab, m, "curve", axis)))
+        per_task, task_curves = [], {}
+        fin = final[(final["suite"] == grp.suite) & (final["budget"] == grp.budget) & final["normalized_score"].notna()]
+        for (task, method), c in fin.groupby(["task", "method"], sort=True):
+            c = c.sort_values("seed")
+            x = c["normalized_score"].to_numpy(dtype=np.float64)[:, None]
+            p, lo, hi = stats.bootstrap(x, stats.mean, reps, stats.stream_seed(seed, lab, task, method, "task"))
+            per_task.append({"suite": grp.suite, "budget": grp.budget, "task": task, "method": method,
+                             "seeds": len(c), "score": float(p), "ci_low": float(lo), "ci_high": float(hi),
+                             "success_rate": float(c["success_rate"].mean()),
+                             "return_mean": float(c["return_mean"].mean()),
+                             "env_steps": float(c["env_steps"].mean()), "wall_s": float(c["wall_s"].mean()),
+                             "nfe": float(c["nfe"].mean())})
+            grid, mat = _curve_matrix([[curves[i]] for i in c["trial_id"]], "env_steps")
+            task_curves[(task, method)] = (grid, *stats.curve_ci(
+                mat, stats.mean, reps, stats.stream_seed(seed, lab, task, method, "task-curve")), len(c))
+        out["groups"].append({"group": grp, "aggregates": agg, "poi": poi, "taus": taus, "profiles": prof,
+                              "efficiency": eff, "per_task": pd.DataFrame(per_task), "task_curves": task_curves,
+                              "ranks": _ranks(agg)})
+    return out
+
+
+def _ranks(agg: dict) -> dict[str, str]:
+    """IQM ranks that only the CIs separate; '=k' marks a shared rank."""
+    names = sorted(agg)
+    ranks = stats.separated_ranks([agg[m]["iqm"][0] for m in names], [agg[m]["iqm"][1] for m in names],
+                                  [agg[m]["iqm"][2] for m in names])
+    return {m: (f"={r}" if ranks.count(r) > 1 else str(r)) for m, r in zip(names, ranks)}
+
+
+def long_rows(result: dict) -> list[dict]:
+    """Every number with its interval, one row each (the aggregates.csv / aggregates.json rows)."""
+    rows = []
+
+    def add(g, section, metric, est, lo, hi, method="", versus="", task="", x=None, n_runs=None, n_tasks=None):
+        rows.append({"section": section, "suite": g.suite, "budget": g.budget, "method": method, "versus": versus,
+                     "task": task, "metric": metric, "x": x, "estimate": float(est), "ci_low": float(lo),
+                     "ci_high": float(hi), "n_runs": n_runs, "n_tasks": n_tasks})
+
+    for r in result["groups"]:
+        g = r["group"]
+        for m, metrics in r["aggregates"].items():
+            for name, (p, lo, hi) in metrics.items():
+                add(g, "aggregate", name, p, lo, hi, m, n_runs=len(g.seeds[m]), n_tasks=len(g.tasks))
+        for (a, b), (p, lo, hi) in sorted(r["poi"].items()):
+            add(g, "probability_of_improvement", "P(method > versus)", p, lo, hi, a, b,
+                n_runs=len(g.seeds[a]), n_tasks=len(g.tasks))
+        for m, (p, lo, hi) in r["profiles"].items():
+            for k, tau in enumerate(r["taus"]):
+                add(g, "performance_profile", "fraction of runs > tau", p[k], lo[k], hi[k], m, x=float(tau),
+                    n_runs=len(g.seeds[m]), n_tasks=len(g.tasks))
+        for (axis, m), (grid, p, lo, hi) in sorted(r["efficiency"].items()):
+            for k, xv in enumerate(grid):
+                add(g, f"sample_efficiency_{axis}", "iqm", p[k], lo[k], hi[k], m, x=float(xv),
+                    n_runs=len(g.seeds[m]), n_tasks=len(g.tasks))
+        for row in r["per_task"].to_dict("records"):
+            add(g, "per_task", "mean", row["score"], row["ci_low"], row["ci_high"], row["method"], task=row["task"],
+                n_runs=row["seeds"], n_tasks=1)
+        for (task, m), (grid, p, lo, hi, n) in sorted(r["task_curves"].items()):
+            for k, xv in enumerate(grid):
+                add(g, "learning_curve_env_steps", "mean", p[k], lo[k], hi[k], m, task=task, x=float(xv),
+                    n_runs=n, n_tasks=1)
+    return rows

@@ -1,0 +1,194 @@
+"""DLPO (Chen et al. 2024): policy gradient over denoising steps plus the diffusion (denoising) loss
+as a regularizer toward the demonstration manifold (ALGORITHMS.md §6).
+
+Each iteration: n_groups initial states x G episodes with a stochastic sampler (per-step Gaussian
+log-probs stored at rollout). Each episode's score becomes an advantage, normalized within its
+initial-state group (`adv_norm = "group"`) or over the whole batch (`"batch"`, DDPO's per-batch
+form), and is broadcast to every env step and every denoising step of the episode.
+
+`penalty_mode = "additive"` (default, our reading of the authors' code):
+    loss = mean_pairs PG(alpha * A) + beta * DiffusionPolicy.bc_loss(demo batch)
+where PG is PPO clip on r = exp(logp_theta - logp_old) (`pg = "ppo"`) or REINFORCE -A logp_theta
+(`pg = "reinforce"`), over (env step, denoising step) pairs, and the demo term is exactly the
+pretraining loss: MSE(eps, eps_theta(sqrt(ab_k) a0 + sqrt(1 - ab_k) eps, k, s)), k uniform, on a fresh
+random batch of demo chunks (chunked with the policy's horizon, normalized with the trial's
+normalizer) per minibatch. beta = 0 is plain DDPO.
+`penalty_mode = "reward_shaping"` (the paper's description): no demo term; the log-prob of the pair
+(sample, step j at timestep k) is weighted by w = alpha * A - beta * pen, where, without gradient,
+eps~ ~ N(0, I), a~^k = sqrt(ab_k) a^0 + sqrt(1 - ab_k) eps~ re-noises the policy's own executed chunk a^0
+and pen = mean over the chunk's elements of (eps~ - eps_theta(a~^k, k, s))^2 (the per-sample
+denoising loss; a squared norm, averaged over elements so that it has bc_loss's scale). Fresh eps~ per
+pair and epoch, evaluated with the current parameters.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+import torch
+
+from bench.data import chunk_dataset
+from bench.groups import group_rollout
+from bench.policies.diffusion import SamplerConfig
+from bench.ppo import chain_step_loss, mean_stats, minibatches
+from bench.pretrain import get_demos
+from bench.registry import register_method
+from methods.base import Method
+
+
+@dataclass(frozen=True)
+class DLPOConfig:
+    n_groups: int = 8  # initial states per iteration
+    group_size: int = 8  # episodes per initial state
+    sampler: Literal["ddpm", "ddim", "sde"] = "ddpm"  # the evaluation sampler, with the std floors of §0
+    sampler_steps: int | None = None  # None = K (ddpm needs K)
+    eta: float = 1.0  # ddim only
+    adv_norm: Literal["group", "batch"] = "group"  # (r - mean) / std within the initial-state group or the batch
+    adv_clip: float = 5.0
+    score: Literal["auto", "return", "success", "success+return"] = "auto"  # auto: the suite's score rule
+    pg: Literal["ppo", "reinforce"] = "ppo"
+    clip: float = 0.01  # PPO clip; matches the mean log-prob reduction (~0.2 with "sum")
+    logprob_reduce: Literal["mean", "sum"] = "mean"
+    alpha: float = 1.0  # weight of the reward (policy-gradient) term; the paper's alpha = 1
+    beta: float = 0.01  # weight of the denoising term (paper: 1; see the README for why 0.01 here); 0 = DDPO
+    penalty_mode: Literal["additive", "reward_shaping"] = "additive"
+    bc_batch_size: int = 256  # demo chunks per minibatch for the additive denoising term
+    actor_lr: float = 1e-4
+    update_epochs: int = 2
+    batch_size: int = 4096  # (env step, denoising step) pairs per minibatch
+    max_grad_norm: float | None = 1.0
+    min_sampling_std: float = 0.1
+    min_logprob_std: float = 0.1
+
+
+def batch_advantages(scores: np.ndarray, clip: float, eps: float = 1e-8) -> np.ndarray:
+    """scores (n_groups, G) -> (r - mean_batch) / (std_batch + eps), clipped; all zero if constant."""
+    c = scores - scores.mean()
+    return np.clip(c / (scores.std() + eps), -clip, clip) if np.abs(c).max() > 1e-12 else np.zeros_like(c)
+
+
+@register_method("dlpo")
+class DLPO(Method):
+    Config = DLPOConfig
+    policy = "diffusion"
+    needs_group_resets = True
+
+    @staticmethod
+    def n_envs(cfg):
+        return cfg.n_groups * cfg.group_size
+
+    def __init__(self, cfg: DLPOConfig, ctx):
+        super().__init__(cfg, ctx)
+        self.actor = ctx.policy
+        self.sampler = SamplerConfig(cfg.sampler, cfg.sampler_steps, cfg.eta, cfg.min_sampling_std,
+                                     cfg.min_logprob_std, logprob_reduce=cfg.logprob_reduce)
+        self.ts = self.actor.timesteps(self.sampler)
+        self.opt = torch.optim.Adam(self.actor.net.parameters(), lr=cfg.actor_lr)
+        self.demo_obs = self.demo_act = None
+        if cfg.penalty_mode == "additive" and cfg.beta > 0:
+            self.demo_obs, self.demo_act = self.load_demos()
+        self.iteration = 0
+
+    def load_demos(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """The trial's demonstrations (the pretraining set, cached), chunked with the policy's horizon and
+        normalized: obs (N, obs_dim), chunks (N, Ta, Da)."""
+        episodes, _ = get_demos(self.ctx.suite, self.ctx.task, self.ctx.budget.demo_episodes)
+        obs, chunks = chunk_dataset(episodes, self.actor.shape[0])
+        return self.ctx.normalizer.obs(torch.as_tensor(obs)), self.ctx.normalizer.act(torch.as_tensor(chunks))
+
+    # --- loss pieces ------------------------------------------------------------------------
+    def demo_loss(self, generator: torch.Generator) -> torch.Tensor:
+        """DiffusionPolicy.bc_loss on a random batch of demo chunks (indices, then k and eps, drawn
+        from `generator`)."""
+        n = len(self.demo_obs)
+        idx = torch.randint(0, n, (min(self.cfg.bc_batch_size, n),), generator=generator)
+        return self.actor.bc_loss(self.demo_obs[idx], self.demo_act[idx], generator)
+
+    @torch.no_grad()
+    def shaping_penalty(self, obs, a0, j, generator: torch.Generator) -> torch.Tensor:
+        """(B,) mean over elements of (eps~ - eps_theta(sqrt(ab_k) a0 + sqrt(1 - ab_k) eps~, k, s))^2,
+        k = the timestep of sampler step j (the step whose log-prob it weights)."""
+        k = self.ts[j]
+        noise = torch.randn(a0.shape, generator=generator)
+        ab = self.actor.alphas_cumprod[k].view(-1, 1, 1)
+        xk = torch.sqrt(ab) * a0 + torch.sqrt(1 - ab) * noise
+        return ((self.actor.eps(xk, k, obs) - noise) ** 2).mean(dim=(1, 2))
+
+    def loss(self, obs, x, x_next, j, old_logp, adv, a0=None, generator: torch.Generator | None = None):
+        """Loss of one minibatch of (sample, sampler step j) pairs. obs (B, obs_dim); x, x_next (B, Ta, Da)
+        the stored transition; old_logp (B,); adv (B,) episode advantages; a0 (B, Ta, Da) the executed
+        chunk (reward_shaping only). -> (loss, stats)."""
+        cfg, gen = self.cfg, generator or self.ctx.generator
+        w = cfg.alpha * adv
+        stats = {"penalty": 0.0, "bc_loss": 0.0}
+        if cfg.penalty_mode == "reward_shaping" and cfg.beta > 0:
+            pen = self.shaping_penalty(obs, a0, j, gen)
+            w = w - cfg.beta * pen
+            stats["penalty"] = pen.mean().item()
+        if cfg.pg == "ppo":
+            loss, st = chain_step_loss(self.actor, self.sampler, obs, x, x_next, j, old_logp, w, cfg.clip, self.ts)
+            st.pop("kl_ref")
+        else:
+            new_logp, _, _ = self.actor.step_logprob(obs, x, x_next, j, self.sampler, timesteps=self.ts)
+            loss = -(w * new_logp).mean()
+            with torch.no_grad():
+                log_ratio = new_logp - old_logp
+                kl = ((log_ratio.exp() - 1) - log_ratio).mean().item()
+            st = {"pg_loss": loss.item(), "approx_kl": kl, "clipfrac": 0.0}
+        if self.demo_obs is not None:
+            bc = self.demo_loss(gen)
+            loss = loss + cfg.beta * bc
+            stats["bc_loss"] = bc.item()
+        return loss, {**st, **stats}
+
+    # --- rollout -> advantages -> loss -> update -------------------------------------------
+    def train_iteration(self):
+        cfg = self.cfg
+        nfe0 = self.actor.nfe
+
+        def policy_fn(obs):
+            out = self.actor.sample(obs, self.sampler, generator=self.ctx.generator, timesteps=self.ts)
+            return out.actions, {"actions": out.actions, "chain": out.chain, "logprob": out.logprob}
+
+        adv_mode = "std" if cfg.adv_norm == "group" else "none"  # batch: recomputed from the scores below
+        batch = group_rollout(self.ctx, policy_fn, cfg.n_groups, cfg.group_size, self.iteration, cfg.score,
+                              adv_mode, cfg.adv_clip)
+        if cfg.adv_norm == "batch":
+            batch.advantages = batch_advantages(batch.scores, cfg.adv_clip)
+        nfe_rollout = self.actor.nfe - nfe0
+        self.iteration += 1
+
+        m = batch.episodes.mask.flatten()  # real (env step, episode) samples
+        obs = batch.episodes.obs.flatten(0, 1)[m]
+        chain = batch.episodes.extras["chain"].flatten(0, 1)[m]  # (M, S + 1, Ta, Da)
+        old_logp = batch.episodes.extras["logprob"].flatten(0, 1)[m]  # (M, S)
+        adv = batch.step_advantages.flatten()[m]
+        if cfg.penalty_mode == "additive":  # zero-advantage samples carry no reward signal
+            keep = adv != 0
+            obs, chain, old_logp, adv = obs[keep], chain[keep], old_logp[keep], adv[keep]
+
+        S = chain.shape[1] - 1
+        stats = []
+        if len(obs):
+            for p in minibatches(len(obs) * S, cfg.batch_size, cfg.update_epochs, self.ctx.generator):
+                e, j = p // S, p % S
+                loss, st = self.loss(obs[e], chain[e, j], chain[e, j + 1], j, old_logp[e, j], adv[e], chain[e, -1])
+                self.opt.zero_grad()
+                loss.backward()
+                if cfg.max_grad_norm is not None:
+                    torch.nn.utils.clip_grad_norm_(self.actor.net.parameters(), cfg.max_grad_norm)
+                self.opt.step()
+                self.ctx.counters.grad_steps += 1
+                stats.append(st)
+        return {**batch.metrics(), **mean_stats(stats), "nfe_rollout": float(nfe_rollout),
+                "nfe_update": float(self.actor.nfe - nfe0 - nfe_rollout)}
+
+    def state_dict(self):
+        return {"policy": self.actor.state_dict(), "opt": self.opt.state_dict(), "iteration": self.iteration}
+
+    def load_state_dict(self, state):
+        self.actor.load_state_dict(state["policy"])
+        self.opt.load_state_dict(state["opt"])
+        self.iteration = state["iteration"]

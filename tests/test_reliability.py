@@ -1,0 +1,174 @@
+"""Sweeps survive kills, lost Ray nodes, failing trials and concurrent runs, with nothing lost."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pandas as pd
+import pytest
+import torch
+
+from bench import results as res
+from bench.registry import METHODS, SUITES
+from bench.scheduler import build_grid, run_sweep
+from bench.trial import VOLATILE_COLUMNS
+
+REPO = Path(__file__).resolve().parent.parent
+BENCH = [sys.executable, "-m", "bench.cli"]
+SWEEP = ["run", "--suite", "toy", "--tasks", "reach", "--methods", "dppo,gaussian_ppo", "--seeds", "2",
+         "--budget", "smoke", "--scheduler", "serial"]
+
+
+def _env(cache: Path) -> dict:
+    return {**os.environ, "DIFFRL_BENCH_CACHE": str(cache), "RAY_AUTH_MODE": "disabled",
+            "PYTHONPATH": f"{REPO}{os.pathsep}{os.environ.get('PYTHONPATH', '')}"}
+
+
+def _table(results: Path) -> pd.DataFrame:
+    df = res.load(results)
+    return df.drop(columns=list(VOLATILE_COLUMNS)).sort_values(["trial_id", "eval_index"]).reset_index(drop=True)
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    """The uninterrupted sweep, with its own cache."""
+    root = tmp_path_factory.mktemp("reference")
+    out = subprocess.run(BENCH + SWEEP + ["--results", str(root / "results")], env=_env(root / "cache"),
+                         capture_output=True, text=True, timeout=300, cwd=REPO)
+    assert out.returncode == 0, out.stderr
+    return _table(root / "results")
+
+
+def _wait_for(cond, proc, timeout=120.0):
+    t0 = time.time()
+    while time.time() - t0 < timeout:
+        if cond():
+            return True
+        if proc.poll() is not None:
+            return False
+        time.sleep(0.01)
+    return False
+
+
+def _checkpoint_with_evals(results: Path, n: int) -> bool:
+    for p in (results / ".checkpoints").glob("*.pt"):
+        try:
+            if len(torch.load(p, weights_only=False)["records"]) >= n:
+                return True
+        except Exception:
+            pass
+    return False
+
+
+KILL_POINTS = {
+    # fresh cache: the demos exist but the checkpoint does not yet -> killed while pretraining
+    "pretraining": lambda r, c: any(c.glob("demos/**/*.npz")) and not any(c.glob("policies/**/*.pt")),
+    "mid-trial": lambda r, c: _checkpoint_with_evals(r, 2),
+    "writing-results": lambda r, c: (r / res.RESULTS_FILE).exists(),
+}
+
+
+@pytest.mark.parametrize("point", list(KILL_POINTS))
+def test_sigkill_then_resume_equals_uninterrupted(point, reference, tmp_path):
+    results, cache = tmp_path / "results", tmp_path / "cache"
+    proc = subprocess.Popen(BENCH + SWEEP + ["--results", str(results)], env=_env(cache), cwd=REPO,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    hit = _wait_for(lambda: KILL_POINTS[point](results, cache), proc)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait(timeout=30)
+    assert hit, f"the sweep ended before reaching the kill point {point!r}"
+    before = res.load(results) if (results / res.RESULTS_FILE).exists() else None
+    if before is not None:
+        assert len(before) and before["trial_id"].nunique() < len(reference["trial_id"].unique())
+    out = subprocess.run(BENCH + SWEEP + ["--results", str(results)], env=_env(cache), capture_output=True,
+                         text=True, timeout=300, cwd=REPO)
+    assert out.returncode == 0, out.stderr
+    if point == "mid-trial":
+        assert "resumed from its checkpoint" in out.stdout, out.stdout
+    after = _table(results)
+    pd.testing.assert_frame_equal(after, reference)
+    assert not after.duplicated(["trial_id", "eval_index"]).any()
+    assert not list((results / ".checkpoints").glob("*.pt")), "finished trials leave no checkpoints"
+
+
+def test_concurrent_run_is_refused_and_first_completes(reference, tmp_path):
+    results, cache = tmp_path / "results", tmp_path / "cache"
+    first = subprocess.Popen(BENCH + SWEEP + ["--results", str(results)], env=_env(cache), cwd=REPO,
+                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    assert _wait_for(lambda: (results / ".lock").exists(), first)
+    second = subprocess.run(BENCH + SWEEP + ["--results", str(results)], env=_env(cache), capture_output=True,
+                            text=True, timeout=120, cwd=REPO)
+    assert second.returncode == 2
+    assert "another bench run is writing" in second.stderr and len(second.stderr.strip().splitlines()) == 1
+    assert first.wait(timeout=300) == 0, first.stderr.read()
+    pd.testing.assert_frame_equal(_table(results), reference)
+
+
+@pytest.fixture
+def faulty_plugins(monkeypatch):
+    """Register the faulty method and suite here and, via $DIFFRL_BENCH_PLUGINS, in Ray workers."""
+    monkeypatch.setenv("DIFFRL_BENCH_PLUGINS", "tests.plugins.faulty")
+    monkeypatch.setenv("PYTHONPATH", f"{REPO}{os.pathsep}{os.environ.get('PYTHONPATH', '')}")
+    import tests.plugins.faulty  # noqa: F401
+
+    yield
+    METHODS._items.pop("nan_ppo", None)
+    SUITES._items.pop("toy_crash", None)
+
+
+def test_nan_and_crashing_trials_are_isolated(faulty_plugins, tmp_path):
+    logs = []
+    grid = build_grid("toy", ["bandit"], ["gaussian_ppo", "nan_ppo"], 1, "smoke", {})
+    grid += build_grid("toy_crash", ["bandit"], ["gaussian_ppo"], 1, "smoke", {})
+    summary = run_sweep(grid, tmp_path, "ray", workers=2, log=logs.append)
+    assert summary == {"total": 3, "ran": 3, "failed": 2}
+    df = res.load(tmp_path)
+    by = {(r.suite, r.method): r for r in df.groupby(["suite", "method"]).head(1).itertuples()}
+    assert by[("toy", "gaussian_ppo")].status == "ok"
+    assert by[("toy", "nan_ppo")].status == "failed" and "non-finite pg_loss" in by[("toy", "nan_ppo")].error
+    crash = by[("toy_crash", "gaussian_ppo")]
+    assert crash.status == "failed" and "worker lost 3 times" in crash.error and crash.attempts == 3
+    assert len(df[(df.suite == "toy") & (df.method == "gaussian_ppo")]) == 3  # its evaluations are all there
+
+
+def test_lost_ray_node_mid_sweep_gives_identical_results(tmp_path):
+    ray = pytest.importorskip("ray")
+    from ray.cluster_utils import Cluster
+
+    grid = build_grid("toy", ["reach"], ["dppo", "gaussian_ppo"], 2, "smoke", {})
+    run_sweep(grid, tmp_path / "serial", "serial", log=lambda s: None)
+    os.environ["PYTHONPATH"] = f"{REPO}{os.pathsep}{os.environ.get('PYTHONPATH', '')}"
+    cluster = Cluster(initialize_head=True, head_node_args={"num_cpus": 0})
+    workers = [cluster.add_node(num_cpus=1) for _ in range(2)]
+    try:
+        ray.init(address=cluster.address, include_dashboard=False, log_to_driver=False)
+        cluster.wait_for_nodes()
+        logs: list[str] = []
+        killed = threading.Event()
+
+        def kill_a_node_once_running():
+            ckpts = tmp_path / "ray" / ".checkpoints"
+            while not killed.is_set():
+                if len(list(ckpts.glob("*.pt"))) >= 2:  # both nodes are inside a trial
+                    cluster.remove_node(workers[0], allow_graceful=False)
+                    killed.set()
+                time.sleep(0.05)
+
+        t = threading.Thread(target=kill_a_node_once_running, daemon=True)
+        t.start()
+        summary = run_sweep(grid, tmp_path / "ray", "ray", log=logs.append)
+        killed.set()
+        assert summary["failed"] == 0, logs
+        df = res.load(tmp_path / "ray")
+        assert df["attempts"].max() >= 2, "the lost node's trial was retried and recorded"
+        assert df["attempts"].max() <= 3
+        pd.testing.assert_frame_equal(_table(tmp_path / "ray"), _table(tmp_path / "serial"))
+    finally:
+        ray.shutdown()
+        cluster.shutdown()
