@@ -45,6 +45,15 @@ def _parser() -> argparse.ArgumentParser:
     rep.add_argument("--reps", default="2000", help="bootstrap replicates per interval (default 2000)")
     rep.add_argument("--seed", default="0", help="seed of the bootstrap resampling (default 0)")
 
+    perf = sub.add_parser("perf", help="throughput benchmark: env ceiling vs fine-tuning speed per method")
+    perf.add_argument("--suite", default="toy")
+    perf.add_argument("--tasks", default=None)
+    perf.add_argument("--methods", default="all")
+    perf.add_argument("--budget", default="quick", help="sets the rollout size of every method")
+    perf.add_argument("--iterations", type=int, default=2)
+    perf.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE")
+    perf.add_argument("--json", default=None, help="also write the numbers to this file")
+
     dem = sub.add_parser("demos", help="build and cache demonstrations, print their quality")
     dem.add_argument("--suite", required=True)
     dem.add_argument("--tasks", default=None)
@@ -149,11 +158,31 @@ def cmd_demos(args) -> None:
               f"return {q['return_mean']:.2f}, success {q['success_rate']:.2f} (hash {key})", flush=True)
 
 
+def cmd_perf(args) -> None:
+    from bench.config import get_budget, parse_sets
+    from bench.perf import run_perf
+    from bench.registry import METHODS, SUITES
+
+    suite = SUITES.get(args.suite)()
+    suite.check_available()
+    get_budget(args.budget)
+    methods = METHODS.parse_list(args.methods)
+    tasks = suite.resolve_tasks(args.tasks)
+    if args.iterations < 1:
+        raise UserError(f"--iterations must be a positive integer, got {args.iterations}")
+    out = run_perf(args.suite, tasks, methods, args.budget, args.iterations,
+                   tuple(sorted(parse_sets(args.sets).items())), log=lambda s: print(s, flush=True))
+    if args.json:
+        Path(args.json).write_text(json.dumps(out, indent=2))
+        print(f"wrote {args.json}")
+
+
 def main(argv: list[str] | None = None) -> int:
     os.environ.setdefault("RAY_AUTH_MODE", "disabled")
     try:
         args = _parser().parse_args(argv)
-        handler = {"list": cmd_list, "run": cmd_run, "report": cmd_report, "demos": cmd_demos}[args.cmd]
+        handler = {"list": cmd_list, "run": cmd_run, "report": cmd_report, "demos": cmd_demos,
+                   "perf": cmd_perf}[args.cmd]
         return handler(args) or 0
     except UserError as exc:
         print(f"bench: error: {exc}", file=sys.stderr)

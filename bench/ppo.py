@@ -6,6 +6,7 @@ import torch
 
 from bench.advantage import RunningReturnStd, gae
 from bench.rollout import StepBatch
+from bench.timing import phase
 
 
 @torch.no_grad()
@@ -13,6 +14,11 @@ def gae_targets(batch: StepBatch, critic: torch.nn.Module, gamma: float, lam: fl
                 scaler: RunningReturnStd | None = None):
     """-> (advantages (T, N), returns (T, N), values (T, N)). Truncated steps bootstrap from
     V(final_obs); the step after the batch bootstraps from V(next_obs)."""
+    with phase("value"):
+        return _gae_targets(batch, critic, gamma, lam, scaler)
+
+
+def _gae_targets(batch, critic, gamma, lam, scaler):
     T, N = batch.rewards.shape
     rewards = batch.rewards
     ended = batch.terminated | batch.truncated

@@ -11,6 +11,7 @@ import numpy as np
 import torch
 
 from bench.data import Normalizer
+from bench.timing import phase
 from suites.base import ChunkVecEnv
 
 # policy_fn(obs (N, obs_dim) normalized) -> (action chunks (N, Ta, Da) normalized, extras {name: (N, ...)})
@@ -41,7 +42,13 @@ class StepBatch:
 
 def _act(env: ChunkVecEnv, normalizer: Normalizer, chunks: torch.Tensor):
     a = normalizer.unact(chunks[:, : env.spec.act_steps]).double().numpy()
-    return env.step_chunk(a)
+    with phase("env"):
+        return env.step_chunk(a)
+
+
+def _sample(policy_fn: PolicyFn, obs: torch.Tensor):
+    with phase("sample"):
+        return policy_fn(obs)
 
 
 class StepCollector:
@@ -65,7 +72,7 @@ class StepCollector:
         obs_l, rew, term, trunc, fin, extras_l = [], [], [], [], [], []
         returns, successes = [], []
         for _ in range(n_steps):
-            chunks, extras = policy_fn(self.obs)
+            chunks, extras = _sample(policy_fn, self.obs)
             res = _act(self.env, self.normalizer, chunks)
             self.counters.env_steps += int(res.steps.sum())
             self._ret += res.reward
@@ -114,7 +121,7 @@ def collect_episodes(env: ChunkVecEnv, normalizer: Normalizer, policy_fn: Policy
     returns, successes, lengths = np.zeros(n), np.zeros(n, bool), np.zeros(n, np.int64)
     obs_l, mask_l, rew_l, extras_l = [], [], [], []
     while alive.any():
-        chunks, extras = policy_fn(obs)
+        chunks, extras = _sample(policy_fn, obs)
         res = _act(env, normalizer, chunks)
         if counters is not None:
             counters.env_steps += int(res.steps[alive].sum())

@@ -1,0 +1,105 @@
+"""`bench perf`: throughput benchmark (not a test). Every ratio is measured in the same run as its
+baseline: the suite's raw vector-env speed with random actions is the ceiling each method's
+fine-tuning throughput is divided by. Each method runs in a fresh subprocess so its peak memory is
+its own."""
+
+from __future__ import annotations
+
+import json
+import os
+import resource
+import subprocess
+import sys
+import time
+from dataclasses import replace
+from typing import Any
+
+import numpy as np
+import torch
+
+from bench import timing
+from bench.trial import TrialSpec, build_method
+
+
+def env_ceiling(suite, task: str, n_envs: int, seconds: float = 2.0, seed: int = 0) -> float:
+    """Env steps/s of `n_envs` envs stepping uniformly random action chunks (in-process)."""
+    spec = suite.spec(task)
+    env = suite.make_env(task, n_envs, seed)
+    rng = np.random.default_rng(seed)
+    env.reset()
+    steps, t0 = 0, time.perf_counter()
+    while time.perf_counter() - t0 < seconds:
+        res = env.step_chunk(rng.uniform(-1, 1, size=(n_envs, spec.act_steps, spec.act_dim)))
+        steps += int(res.steps.sum())
+    rate = steps / (time.perf_counter() - t0)
+    env.close()
+    return rate
+
+
+def method_throughput(spec: TrialSpec, iterations: int = 2, warmup: int = 1) -> dict[str, Any]:
+    """Fine-tuning throughput of one method after `warmup` iterations: env steps/s, wall-clock split
+    by phase, NFE per env step, peak RSS of this process."""
+    torch.set_num_threads(spec.threads)
+    method, ctx = build_method(spec)
+    for _ in range(warmup):
+        method.train_iteration()
+    steps0, nfe0, before, t0 = ctx.counters.env_steps, ctx.policy.nfe, timing.snapshot(), time.perf_counter()
+    for _ in range(iterations):
+        method.train_iteration()
+    wall = time.perf_counter() - t0
+    split = timing.since(before)
+    steps, nfe = ctx.counters.env_steps - steps0, ctx.policy.nfe - nfe0
+    split["update"] = wall - sum(split.get(k, 0.0) for k in ("env", "sample", "value"))
+    ctx.env.close()
+    return {"suite": spec.suite, "task": spec.task, "method": spec.method, "budget": spec.budget,
+            "iterations": iterations, "env_steps": steps, "wall_s": wall, "env_steps_per_s": steps / wall,
+            "split_s": {k: split.get(k, 0.0) for k in timing.PHASES}, "nfe_per_env_step": nfe / max(steps, 1),
+            "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
+
+
+def _in_subprocess(spec: TrialSpec, iterations: int) -> dict[str, Any]:
+    args = json.dumps({"spec": spec.__dict__, "iterations": iterations})
+    out = subprocess.run([sys.executable, "-m", "bench.perf", args], capture_output=True, text=True,
+                         env={**os.environ, "OMP_NUM_THREADS": str(spec.threads)})
+    if out.returncode != 0:
+        return {"method": spec.method, "task": spec.task, "error": out.stderr.strip().splitlines()[-1:]}
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def run_perf(suite_name: str, tasks: list[str], methods: list[str], budget: str = "quick", iterations: int = 2,
+             overrides: tuple = (), log=print) -> dict[str, Any]:
+    from bench.registry import SUITES
+    from bench.trial import trial_config
+
+    suite = SUITES.get(suite_name)()
+    out: dict[str, Any] = {"suite": suite_name, "budget": budget, "threads": 1, "ceilings": {}, "methods": []}
+    for task in tasks:
+        spec0 = TrialSpec(suite_name, task, methods[0], 0, budget, overrides)
+        n_envs = trial_config(spec0)[1].n_envs(trial_config(spec0)[3])
+        ceiling = env_ceiling(suite, task, n_envs)
+        out["ceilings"][task] = {"n_envs": n_envs, "env_steps_per_s": ceiling}
+        log(f"{suite_name}/{task}: raw env ceiling {ceiling:,.0f} env steps/s ({n_envs} envs, random actions)")
+        for m in methods:
+            row = _in_subprocess(replace(spec0, method=m), iterations)
+            if "error" not in row:
+                row["fraction_of_ceiling"] = row["env_steps_per_s"] / ceiling
+            out["methods"].append(row)
+            log(format_row(row))
+    return out
+
+
+def format_row(r: dict[str, Any]) -> str:
+    if "error" in r:
+        return f"  {r['method']:14s} FAILED: {r['error']}"
+    s = r["split_s"]
+    tot = max(sum(s.values()), 1e-9)
+    parts = " ".join(f"{k} {100 * v / tot:4.1f}%" for k, v in s.items())
+    return (f"  {r['method']:14s} {r['env_steps_per_s']:9,.0f} env steps/s = {100 * r['fraction_of_ceiling']:5.1f}% "
+            f"of ceiling | {parts} | NFE/env step {r['nfe_per_env_step']:6.1f} | peak {r['peak_rss_mb']:6.0f} MB")
+
+
+if __name__ == "__main__":  # one measurement in a fresh process: python -m bench.perf '<json>'
+    req = json.loads(sys.argv[1])
+    d = req["spec"]
+    d["overrides"] = tuple(tuple(x) for x in d["overrides"])
+    print(json.dumps(method_throughput(TrialSpec(**d), req["iterations"])))
