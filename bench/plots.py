@@ -21,6 +21,7 @@ METRIC_TITLES = {"iqm": "IQM", "mean": "Mean", "median": "Median", "optimality_g
 def _render(fig) -> tuple[bytes, bytes]:
     png, svg = io.BytesIO(), io.BytesIO()
     fig.savefig(png, format="png", metadata={"Software": None})
+    fig.set_layout_engine("none")  # keep the layout of the first draw: the SVG has the same one, computed once
     fig.savefig(svg, format="svg", metadata={"Date": None, "Creator": None})
     return png.getvalue(), svg.getvalue()
 

@@ -46,6 +46,28 @@ def iqm(scores: np.ndarray) -> np.ndarray:
     return flat[..., k:flat.shape[-1] - k].mean(axis=-1)
 
 
+def _iqm_replicates(scores: np.ndarray, idx: np.ndarray) -> np.ndarray:
+    """scores (..., R, T), idx (k, R, T) -> (k, ...): equals moveaxis(iqm(_resample(scores, idx)), -1, 0), faster.
+
+    The N pooled scores are sorted once; a replicate is a count per original score, and its IQM weighs each sorted
+    score by how many of its copies land at pooled positions [lo, N - lo)."""
+    r, t = scores.shape[-2:]
+    n, reps = r * t, idx.shape[0]
+    lo, hi = int(0.25 * n), n - int(0.25 * n)
+    dt = np.int16 if n < 2**15 else np.int64
+    flat = scores.reshape(scores.shape[:-2] + (n,))
+    order = np.argsort(flat, axis=-1, kind="stable")
+    vals = np.take_along_axis(flat, order, axis=-1)
+    ids = (idx * t + np.arange(t)).reshape(reps, n) + n * np.arange(reps)[:, None]
+    counts = np.bincount(ids.ravel(), minlength=reps * n).reshape(reps, n).astype(dt)
+    c = counts[:, order]  # (k, ..., N), each leading index in its own sorted order
+    cum = np.cumsum(c, axis=-1, dtype=dt)
+    w = np.minimum(cum, hi).astype(dt)
+    w -= np.maximum(cum - c, lo).astype(dt)
+    np.maximum(w, 0, out=w)
+    return np.einsum("k...n,...n->k...", w, vals) / (hi - lo)
+
+
 def mean(scores: np.ndarray) -> np.ndarray:
     """(..., R, T) -> (...): mean over tasks of the per-task mean over runs."""
     return np.asarray(scores, dtype=np.float64).mean(axis=-2).mean(axis=-1)
@@ -98,7 +120,10 @@ def bootstrap(scores: np.ndarray, func: Callable[[np.ndarray], np.ndarray], reps
     r, t = s.shape[-2:]
     point = np.asarray(func(s))
     idx = stratified_indices(np.random.default_rng(seed), r, t, reps)
-    parts = [np.moveaxis(np.asarray(func(_resample(s, idx[c]))), -1, 0) for c in _chunks(reps, s.size)]
+    if func is iqm:
+        parts = [_iqm_replicates(s, idx[c]) for c in _chunks(reps, s.size)]
+    else:
+        parts = [np.moveaxis(np.asarray(func(_resample(s, idx[c]))), -1, 0) for c in _chunks(reps, s.size)]
     lo, hi = _percentile_ci(np.concatenate(parts, axis=0), level)
     return point, lo, hi
 
@@ -118,10 +143,11 @@ def interval_estimates(score_dict: dict[str, np.ndarray], metrics: list[str] | N
 
 
 def probability_of_improvement(x: np.ndarray, y: np.ndarray) -> np.ndarray:
-    """x (..., n, T), y (..., m, T) -> (...): mean over tasks of P(X_t > Y_t) + P(X_t = Y_t) / 2."""
+    """x (..., n, T), y (..., m, T) -> (...): mean over tasks of P(X_t > Y_t) + P(X_t = Y_t) / 2,
+    computed as (1 + mean(sign(x - y))) / 2 over the n*m pairs of each task."""
     x = np.asarray(x, dtype=np.float64)[..., :, None, :]
     y = np.asarray(y, dtype=np.float64)[..., None, :, :]
-    per_task = (x > y).mean(axis=(-3, -2)) + 0.5 * (x == y).mean(axis=(-3, -2))
+    per_task = 0.5 + 0.5 * np.sign(x - y).mean(axis=(-3, -2))
     return per_task.mean(axis=-1)
 
 

@@ -1,0 +1,177 @@
+"""`bench report` on a small synthetic results directory: every output, determinism, failed/missing/dropped runs
+listed, and the HTML rendered by headless Chromium where it is installed."""
+
+import json
+import re
+import shutil
+import subprocess
+from pathlib import Path
+
+import pandas as pd
+import pytest
+
+from bench import results as res
+from bench.cli import main
+from bench.perf_report import synthetic_results
+from bench.report import generate
+
+FIGURES = ["aggregates", "profiles", "improvement", "efficiency_env_steps", "efficiency_wall_s", "efficiency_nfe",
+           "task_curves"]
+CHROMIUM = shutil.which("chromium") or ("/usr/bin/chromium" if Path("/usr/bin/chromium").exists() else None)
+REPS = 200
+
+
+def _toy_table() -> pd.DataFrame:
+    """2 tasks x 3 methods x 3 seeds, with:
+    - task01/method02/seed 2 not run (the table is cut at 17 trials),
+    - task00/method01/seed 1 failed,
+    - method_partial run on task00 only (left out of the aggregates)."""
+    df = synthetic_results(17, n_tasks=2, n_methods=3, fail_rate=0.0)
+    fail = (df["task"] == "task00") & (df["method"] == "method01") & (df["seed"] == 1)
+    row = df[fail].iloc[[0]].copy()
+    row[["status", "eval_index", "error"]] = ["failed", -1, "Traceback (most recent call last):\nValueError: boom"]
+    for c in ["env_steps", "normalized_score", "return_mean", "success_rate", "nfe"]:
+        row[c] = float("nan")
+    part = df[(df["task"] == "task00") & (df["method"] == "method00")].copy()
+    part["method"] = "method_partial"
+    part["normalized_score"] = part["normalized_score"] + 5
+    part["trial_id"] = [res.trial_id(r) for r in part[res.KEY].to_dict("records")]
+    out = pd.concat([df[~fail], row, part], ignore_index=True)
+    return out.sort_values(["trial_id", "eval_index"], kind="stable").reset_index(drop=True)
+
+
+@pytest.fixture(scope="module")
+def toy(tmp_path_factory):
+    root = tmp_path_factory.mktemp("report")
+    results_dir = root / "results"
+    results_dir.mkdir()
+    res.write(results_dir, _toy_table())
+    first = generate(results_dir, root / "a", reps=REPS, seed=0)
+    generate(results_dir, root / "b", reps=REPS, seed=0)
+    return {"root": root, "results": results_dir, "a": root / "a", "b": root / "b", "paths": first}
+
+
+def test_writes_every_output(toy):
+    out = toy["a"]
+    for name in ["leaderboard.md", "leaderboard.html", "aggregates.csv", "aggregates.json"]:
+        assert (out / name).stat().st_size > 0, name
+    for fig in FIGURES:
+        for ext in ("png", "svg"):
+            path = out / "figures" / f"synth_synthetic_{fig}.{ext}"
+            assert path.stat().st_size > 1000, path
+    assert (out / "figures" / "synth_synthetic_aggregates.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert set(toy["paths"]) == {"markdown", "html", "csv", "json", "figures"}
+
+
+def test_byte_identical_apart_from_the_timestamp_line(toy):
+    files = sorted(p.relative_to(toy["a"]) for p in toy["a"].rglob("*") if p.is_file())
+    assert files == sorted(p.relative_to(toy["b"]) for p in toy["b"].rglob("*") if p.is_file())
+    for rel in files:
+        a, b = (toy["a"] / rel).read_bytes(), (toy["b"] / rel).read_bytes()
+        if rel.name in ("leaderboard.md", "leaderboard.html"):
+            la, lb = a.decode().splitlines(), b.decode().splitlines()
+            assert len(la) == len(lb)
+            diff = [i for i, (x, y) in enumerate(zip(la, lb)) if x != y]
+            stamp = [i for i, x in enumerate(la) if "Generated " in x]
+            assert len(stamp) == 1 and set(diff) <= set(stamp), rel
+        else:
+            assert a == b, rel
+
+
+def test_markdown_lists_failed_missing_dropped_and_provenance(toy):
+    md = (toy["a"] / "leaderboard.md").read_text()
+    for heading in ["## synth / synthetic", "### Aggregates", "### Probability of improvement", "### Per task",
+                    "### Missing runs", "## Failed trials", "## Provenance"]:
+        assert heading in md, heading
+    failed = md.split("## Failed trials")[1].split("## Provenance")[0]
+    assert "| synth | synthetic | task00 | method01 | 1 | failed | ValueError: boom |" in failed
+    missing = md.split("### Missing runs")[1].split("### Figures")[0]
+    assert "| task00 | method01 | 2 | 3 | 1 | 1: failed |" in missing
+    assert "| task01 | method02 | 2 | 3 | 2 | 2: not run |" in missing
+    assert "| task01 | method_partial | 0 | 3 | 0 1 2 |" in missing
+    assert "| method_partial | no finished run on task(s) task01 |" in md
+    assert "| task01 | method01 | 1 | this seed did not finish on every task of the group |" in md
+    assert "| task00 | method02 | 2 | this seed did not finish on every task of the group |" in md
+    assert "Fewer than 5 runs per task" in md
+    assert f"{REPS} replicates, seed 0" in md
+    for key in ["git revisions: synthetic", "versions: diffrl-bench synthetic", "hardware: synthetic", "budgets:",
+                "trials: 20 (failed: 1, ok: 19)", "trials finished:"]:
+        assert key in md, key
+    agg = md.split("### Aggregates")[1].split("Left out of the aggregates")[0]
+    assert "method_partial" not in agg and all(f"method0{i}" in agg for i in range(3))
+
+
+def test_numbers_files(toy):
+    csv = pd.read_csv(toy["a"] / "aggregates.csv")
+    doc = json.loads((toy["a"] / "aggregates.json").read_text())
+    assert len(doc["rows"]) == len(csv)
+    assert doc["settings"]["reps"] == REPS and doc["settings"]["seed"] == 0
+    agg = csv[csv["section"] == "aggregate"]
+    assert sorted(set(agg["metric"])) == ["iqm", "mean", "median", "optimality_gap"]
+    assert sorted(set(agg["method"])) == ["method00", "method01", "method02"]
+    assert (agg["ci_low"] <= agg["estimate"] + 1e-9).all() and (agg["estimate"] <= agg["ci_high"] + 1e-9).all()
+    # method01 keeps the seeds finished on both tasks (0 and 2), method02 seeds 0 and 1
+    assert doc["groups"][0]["seeds_used"] == {"method00": [0, 1, 2], "method01": [0, 2], "method02": [0, 1]}
+    poi = csv[csv["section"] == "probability_of_improvement"]
+    assert len(poi) == 6
+    for section in ["performance_profile", "sample_efficiency_env_steps", "sample_efficiency_wall_s",
+                    "sample_efficiency_nfe", "per_task", "learning_curve_env_steps"]:
+        assert (csv["section"] == section).any(), section
+    # per-task rows use every finished seed of the cell, method_partial included
+    pt = csv[(csv["section"] == "per_task") & (csv["task"] == "task00")]
+    assert dict(zip(pt["method"], pt["n_runs"])) == {"method00": 3, "method01": 2, "method02": 3, "method_partial": 3}
+
+
+def test_cli_report_with_reps(toy, capsys):
+    out = toy["root"] / "cli"
+    assert main(["report", "--results", str(toy["results"]), "--out", str(out), "--reps", "50", "--seed", "3"]) == 0
+    assert "leaderboard.md" in capsys.readouterr().out
+    assert "50 replicates, seed 3" in (out / "leaderboard.md").read_text()
+    assert json.loads((out / "aggregates.json").read_text())["settings"]["reps"] == 50
+    assert main(["report", "--results", str(toy["results"]), "--out", str(out), "--reps", "0"]) == 2
+    assert "--reps must be a positive integer" in capsys.readouterr().err
+
+
+def test_empty_results_is_a_user_error(tmp_path, capsys):
+    (tmp_path / "r").mkdir()
+    assert main(["report", "--results", str(tmp_path / "r"), "--out", str(tmp_path / "o")]) == 2
+    assert "no results" in capsys.readouterr().err
+
+
+def test_html_is_self_contained(toy):
+    page = (toy["a"] / "leaderboard.html").read_text()
+    assert "http://" not in page and "https://" not in page and "<link" not in page
+    assert page.count('src="data:image/png;base64,') == len(FIGURES)
+    for tid in ["agg0", "poi0", "task0", "miss0", "failed"]:
+        assert f'<table id="{tid}" class="sortable">' in page
+
+
+def _chromium(*args: str, timeout: int = 180) -> subprocess.CompletedProcess:
+    return subprocess.run([CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
+                           "--disable-component-update", "--disable-sync", "--no-first-run", *args],
+                          capture_output=True, text=True, timeout=timeout)
+
+
+@pytest.mark.skipif(CHROMIUM is None, reason="chromium is not installed (apt-get install chromium) to render the HTML")
+def test_chromium_renders_tables_and_figures(toy, tmp_path):
+    page = toy["a"] / "leaderboard.html"
+    shot = tmp_path / "shot.png"
+    r = _chromium(f"--user-data-dir={tmp_path / 'profile1'}", f"--screenshot={shot}", "--window-size=1400,2000",
+                  page.resolve().as_uri())
+    assert shot.exists() and shot.stat().st_size > 10_000, r.stderr[-2000:]
+    # the DOM after scripts ran, with two clicks on the per-task table's score header replayed by a script
+    sorted_copy = tmp_path / "sorted.html"
+    sorted_copy.write_text(page.read_text().replace(
+        "</body>", "<script>sortTable('task0',3);sortTable('task0',3);</script></body>"))
+    r = _chromium(f"--user-data-dir={tmp_path / 'profile2'}", "--dump-dom", sorted_copy.resolve().as_uri())
+    dom = r.stdout
+    assert '<table id="agg0" class="sortable"' in dom, r.stderr[-2000:]
+    assert '<table id="poi0" class="sortable"' in dom and '<table id="failed" class="sortable"' in dom
+    assert dom.count('<img alt="synth_synthetic_') == len(FIGURES)
+    assert dom.count('src="data:image/png;base64,') == len(FIGURES)
+    body = dom.split('<table id="task0"')[1].split("<tbody>")[1].split("</tbody>")[0]
+    scores = [float(re.findall(r'<td data-v="([^"]+)"', row)[0]) for row in body.split("<tr>")[1:]]
+    assert len(scores) == 7 and scores == sorted(scores, reverse=True)  # by the numbers; second click: descending
+    original = (toy["a"] / "leaderboard.html").read_text().split('<table id="task0"')[1].split("</tbody>")[0]
+    assert [float(v) for v in re.findall(r'<tr><td>[^<]*</td><td>[^<]*</td><td>[^<]*</td><td data-v="([^"]+)"',
+                                         original)] != scores  # the script did reorder the rows
