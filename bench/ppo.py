@@ -75,3 +75,14 @@ def chain_step_loss(policy, sc, obs, x, x_next, j, old_logp, adv, clip, timestep
 
 def mean_stats(stats: list[dict[str, float]]) -> dict[str, float]:
     return {k: sum(s[k] for s in stats) / len(stats) for k in stats[0]} if stats else {}
+
+
+def pair_value_loss(critic, obs: torch.Tensor, returns: torch.Tensor, e: torch.Tensor, dedupe: bool = True):
+    """0.5 * mean over minibatch pairs of (V(obs[e]) - returns[e])^2, e (B,) env-step indices with
+    repeats (one per sampled denoising step). With `dedupe` the critic runs once per distinct env
+    step and each squared error is weighted by its multiplicity: the same loss and gradient, fewer
+    critic passes."""
+    if not dedupe:
+        return 0.5 * ((critic(obs[e]) - returns[e]) ** 2).mean()
+    uniq, counts = torch.unique(e, return_counts=True)
+    return 0.5 * (counts * (critic(obs[uniq]) - returns[uniq]) ** 2).sum() / len(e)

@@ -17,7 +17,7 @@ import torch
 from bench.advantage import RunningReturnStd
 from bench.policies.diffusion import SamplerConfig
 from bench.policies.nets import Critic
-from bench.ppo import chain_step_loss, gae_targets, mean_stats, minibatches, normalize
+from bench.ppo import chain_step_loss, gae_targets, mean_stats, minibatches, normalize, pair_value_loss
 from bench.registry import register_method
 from methods.base import Method
 
@@ -115,7 +115,7 @@ class DPPO(Method):
         stats = []
         for p in minibatches(len(obs) * Kp, cfg.batch_size, cfg.update_epochs, self.ctx.generator):
             e, i = p // Kp, p % Kp  # env-step sample, trained-step index (0 = noisiest)
-            v_loss = 0.5 * ((self.critic(obs[e]) - ret[e]) ** 2).mean()
+            v_loss = pair_value_loss(self.critic, obs, ret, e)
             if warmup:
                 loss, st = cfg.vf_coef * v_loss, {"pg_loss": 0.0, "approx_kl": 0.0, "clipfrac": 0.0}
             else:
