@@ -9,7 +9,7 @@ from __future__ import annotations
 import copy
 import math
 import os
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, fields, replace
 from typing import Any
 
 import numpy as np
@@ -33,12 +33,25 @@ class PretrainConfig:
 
 
 @dataclass(frozen=True)
+class ChunkConfig:
+    """Action-chunk override for every method alike (None = the suite's EnvSpec value)."""
+
+    horizon_steps: int | None = None  # Ta predicted
+    act_steps: int | None = None  # executed per env step
+
+    def apply(self, spec):
+        return replace(spec, horizon_steps=self.horizon_steps or spec.horizon_steps,
+                       act_steps=self.act_steps or spec.act_steps)
+
+
+@dataclass(frozen=True)
 class PolicySettings:
     """Everything that shapes a pretrained policy; suites and `--set policy.x=v` override fields."""
 
     diffusion: DiffusionConfig = DiffusionConfig()
     gaussian: GaussianConfig = GaussianConfig()
     pretrain: PretrainConfig = PretrainConfig()
+    chunk: ChunkConfig = ChunkConfig()
 
     def with_overrides(self, overrides: dict[str, Any]) -> PolicySettings:
         parts = {}

@@ -120,13 +120,13 @@ def trial_config(spec: TrialSpec):
 def config_hash(spec: TrialSpec) -> str:
     suite, _, budget, cfg, settings = trial_config(spec)
     return stable_hash({"method": asdict(cfg), "policy": asdict(settings), "budget": asdict(budget),
-                        "spec": asdict(suite.spec(spec.task))})
+                        "spec": asdict(settings.chunk.apply(suite.spec(spec.task)))})
 
 
 def _build(spec: TrialSpec):
     torch.set_num_threads(spec.threads)
     suite, method_cls, budget, cfg, settings = trial_config(spec)
-    env_spec = suite.spec(spec.task)
+    env_spec = settings.chunk.apply(suite.spec(spec.task))
     gen = seed_everything(derive_seed(spec.suite, spec.task, spec.method, spec.seed, "torch"))
 
     from_scratch = getattr(cfg, "init", "pretrained") == "scratch"
@@ -140,6 +140,7 @@ def _build(spec: TrialSpec):
             budget.demo_episodes, derive_seed(spec.suite, spec.task, spec.seed, "pretrain"))
     counters = Counters()
     env = suite.make_env(spec.task, method_cls.n_envs(cfg), derive_seed(spec.suite, spec.task, spec.seed, "env"))
+    env.spec = env_spec  # the chunk the policy emits (see ChunkConfig)
     ctx = TrialContext(suite, spec.task, env_spec, budget, spec.seed, env, normalizer, policy, gen, counters,
                        derive_seed(spec.suite, spec.task, spec.seed, "groups"), not from_scratch,
                        env_seed=derive_seed(spec.suite, spec.task, spec.seed, "env"))
@@ -161,6 +162,7 @@ def _run(spec: TrialSpec, t0: float):
     policy, normalizer, counters, env = ctx.policy, ctx.normalizer, ctx.counters, ctx.env
     n_eval = min(budget.eval_episodes, getattr(suite, "max_eval_envs", 64))
     eval_env = suite.make_env(spec.task, n_eval, derive_seed(spec.suite, spec.task, "eval-env"))
+    eval_env.spec = env_spec
     eval_ids = derive_seed(spec.suite, spec.task, "eval") + np.arange(budget.eval_episodes)
     eval_gen = torch.Generator()
     records: list[dict[str, Any]] = []
