@@ -53,6 +53,9 @@ def _parser() -> argparse.ArgumentParser:
     perf.add_argument("--iterations", type=int, default=2)
     perf.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE")
     perf.add_argument("--json", default=None, help="also write the numbers to this file")
+    perf.add_argument("--peers", action="store_true", help="also: Gaussian PPO vs SB3 PPO, DPPO reference config")
+    perf.add_argument("--scaleout", action="store_true", help="also: robosuite trials/hour with 1 vs 2 Ray workers")
+    perf.add_argument("--report-trials", type=int, default=1000, help="synthetic trials for the report timing")
 
     dem = sub.add_parser("demos", help="build and cache demonstrations, print their quality")
     dem.add_argument("--suite", required=True)
@@ -170,8 +173,24 @@ def cmd_perf(args) -> None:
     tasks = suite.resolve_tasks(args.tasks)
     if args.iterations < 1:
         raise UserError(f"--iterations must be a positive integer, got {args.iterations}")
+    log = lambda s: print(s, flush=True)  # noqa: E731
     out = run_perf(args.suite, tasks, methods, args.budget, args.iterations,
-                   tuple(sorted(parse_sets(args.sets).items())), log=lambda s: print(s, flush=True))
+                   tuple(sorted(parse_sets(args.sets).items())), log=log)
+    if args.peers:
+        from bench import perf_peers
+
+        out["peers"] = {"sb3": perf_peers.sb3_vs_gaussian_ppo(log=log),
+                        "dppo": perf_peers.dppo_reference_iteration(log)}
+    if args.scaleout:
+        from bench import perf_peers
+
+        out["scaleout"] = perf_peers.scaleout(log=log)
+    if args.report_trials > 0:
+        from bench.perf_report import time_report
+
+        secs = time_report(args.report_trials)
+        out["report_s"] = {"trials": args.report_trials, "seconds": secs}
+        log(f"bench report on a synthetic table of {args.report_trials} trials: {secs:.1f} s")
     if args.json:
         Path(args.json).write_text(json.dumps(out, indent=2))
         print(f"wrote {args.json}")

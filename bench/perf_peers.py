@@ -1,0 +1,81 @@
+"""Side-by-side peers for `bench perf --peers` and `--scaleout`, each measured in the same run as
+what it is compared with.
+
+(a) Gaussian PPO vs stable-baselines3 PPO at identical hyperparameters on Hopper-v5 (SB3's PPO
+    defaults: 1 env, 2048 steps per rollout, minibatch 64, 10 epochs, lr 3e-4, clip 0.2, 64x64 tanh
+    networks, GAE 0.95, max grad norm 0.5, std 1 at init; our policy with a 1-step chunk, from scratch).
+(b) DPPO at the reference Hopper fine-tuning configuration: 40 envs x 500 chunk steps x Ta 4 =
+    80k env steps per iteration, minibatch 50,000 pairs, 5 epochs, K 20 / K' 10, 3x512 denoiser.
+(c) Scale-out: trials per hour of the same robosuite sweep with 1 and 2 Ray workers.
+"""
+
+from __future__ import annotations
+
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from bench.perf import method_throughput
+from bench.trial import TrialSpec
+
+SB3_MATCHED = (
+    ("init", "scratch"), ("n_envs", "1"), ("n_steps", "2048"), ("batch_size", "64"), ("update_epochs", "10"),
+    ("actor_lr", "3e-4"), ("critic_lr", "3e-4"), ("clip", "0.2"), ("gamma", "0.99"), ("gae_lambda", "0.95"),
+    ("vf_coef", "0.5"), ("ent_coef", "0.0"), ("max_grad_norm", "0.5"), ("target_kl", "none"),
+    ("reward_scaling", "false"), ("std_init", "1.0"), ("std_max", "1.0"), ("critic_dims", "64,64"),
+    ("policy.actor_dims", "64,64"), ("policy.actor_activation", "tanh"), ("policy.horizon_steps", "1"),
+    ("policy.act_steps", "1"),
+)
+
+DPPO_REFERENCE = (("n_envs", "40"), ("n_steps", "500"), ("batch_size", "50000"), ("update_epochs", "5"),
+                  ("ft_denoising_steps", "10"), ("policy.denoiser_dims", "512,512,512"),
+                  ("policy.denoising_steps", "20"))
+
+
+def sb3_vs_gaussian_ppo(rollouts: int = 2, log=print) -> dict[str, Any]:
+    import gymnasium as gym
+    from stable_baselines3 import PPO
+
+    torch.set_num_threads(1)
+    ours = method_throughput(TrialSpec("gym", "hopper", "gaussian_ppo", 0, "smoke", SB3_MATCHED), rollouts)
+    model = PPO("MlpPolicy", gym.make("Hopper-v5"), seed=0, device="cpu", verbose=0)
+    model.learn(2048)  # warm-up rollout + update, as ours had one
+    t0 = time.perf_counter()
+    model.learn(2048 * rollouts, reset_num_timesteps=False)
+    sb3 = 2048 * rollouts / (time.perf_counter() - t0)
+    out = {"ours_env_steps_per_s": ours["env_steps_per_s"], "sb3_env_steps_per_s": sb3,
+           "ratio": ours["env_steps_per_s"] / sb3, "ours_split_s": ours["split_s"]}
+    log(f"Gaussian PPO vs SB3 PPO, Hopper-v5, identical hyperparameters: ours {out['ours_env_steps_per_s']:,.0f} "
+        f"vs SB3 {sb3:,.0f} env steps/s (x{out['ratio']:.2f})")
+    return out
+
+
+def dppo_reference_iteration(log=print) -> dict[str, Any]:
+    r = method_throughput(TrialSpec("gym", "hopper", "dppo", 0, "smoke", DPPO_REFERENCE), iterations=1, warmup=0)
+    s = r["split_s"]
+    log(f"DPPO, reference Hopper config: {r['wall_s']:.1f} s per iteration of {r['env_steps']:,} env steps "
+        f"({r['env_steps_per_s']:,.0f}/s): env {s['env']:.1f} s, sampling {s['sample']:.1f} s, "
+        f"value pass {s['value']:.1f} s, update {s['update']:.1f} s; NFE/env step {r['nfe_per_env_step']:.1f}; "
+        f"peak {r['peak_rss_mb']:.0f} MB (reference code on this machine: ~67 s = env 7, sampling 10, "
+        "old-logprob/value 2.8, update 47)")
+    return r
+
+
+def scaleout(suite: str = "robosuite", task: str = "lift", trials: int = 4, log=print) -> dict[str, Any]:
+    """Trials per hour for the same smoke sweep with 1 and 2 Ray workers (caches warmed first)."""
+    from bench.scheduler import build_grid, run_sweep
+
+    grid = build_grid(suite, [task], ["gaussian_ppo"], trials, "smoke", {})
+    with tempfile.TemporaryDirectory() as tmp:
+        run_sweep(grid[:1], Path(tmp) / "warm", "serial", log=lambda s: None)  # demos + pretraining cached
+        out = {}
+        for workers in (1, 2):
+            t0 = time.perf_counter()
+            run_sweep(grid, Path(tmp) / f"w{workers}", "ray", workers=workers, log=lambda s: None)
+            out[workers] = trials / (time.perf_counter() - t0) * 3600
+    log(f"scale-out {suite}/{task}: {out[1]:.0f} trials/h with 1 Ray worker, {out[2]:.0f} with 2 "
+        f"(x{out[2] / out[1]:.2f})")
+    return {"trials_per_hour": out, "ratio": out[2] / out[1]}
