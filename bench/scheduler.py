@@ -182,7 +182,8 @@ def _run_ray(todo, rev, workers, address, gpus, on_result, prog, max_retries: in
                     raise UserError(f"cannot reach Ray cluster at --ray-address {address} ({type(exc).__name__}); "
                                     "check the address or omit it to start a local instance") from None
             else:
-                ray.init(num_cpus=workers or os.cpu_count(), **kwargs)
+                # "local": a private instance, never another user's cluster found in /tmp/ray
+                ray.init(address="local", num_cpus=workers or os.cpu_count(), **kwargs)
         avail = ray.cluster_resources()
         if gpus > 0 and avail.get("GPU", 0) < gpus:
             raise UserError(f"--gpus-per-trial {gpus} requested but the Ray cluster has {avail.get('GPU', 0)} GPUs; "

@@ -1,0 +1,220 @@
+"""The command line: `bench list`, and the bad-input catalog. Every user error is exactly one line on
+stderr, exit code 2, and leaves the results directory without a (new or changed) results file."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pandas as pd
+import pytest
+import torch
+
+from bench import RESULTS_SCHEMA_VERSION
+from bench.cli import main
+from bench.config import BUDGETS
+from bench.registry import METHODS, SUITES
+from bench.results import COLUMNS, RESULTS_FILE
+
+BENCH = Path(sys.executable).with_name("bench")
+NO_CUDA = pytest.mark.skipif(torch.cuda.is_available(), reason="needs a machine without CUDA")
+
+
+def cli(capfd, *argv: str):
+    rc = main([str(a) for a in argv])
+    out, err = capfd.readouterr()
+    return rc, out, err
+
+
+def assert_user_error(rc, err, *needles):
+    lines = err.strip("\n").splitlines()
+    assert rc == 2, err
+    assert len(lines) == 1, f"expected one stderr line, got:\n{err}"
+    assert lines[0].startswith("bench: error: ")
+    for n in needles:
+        assert n in lines[0], f"{n!r} not in {lines[0]!r}"
+
+
+# ---------------------------------------------------------------------------------------------
+# bench list
+
+
+def test_list_text(capfd):
+    rc, out, err = cli(capfd, "list")
+    assert rc == 0 and not err
+    for name in SUITES.names() + METHODS.names() + list(BUDGETS):
+        assert name in out
+    for name in SUITES.names():
+        for task in SUITES.get(name).tasks:
+            assert task in out
+
+
+def test_list_json(capfd):
+    rc, out, err = cli(capfd, "list", "--json")
+    assert rc == 0 and not err
+    data = json.loads(out)
+    assert set(data) == {"suites", "methods", "budgets"}
+    assert sorted(data["suites"]) == SUITES.names() and sorted(data["methods"]) == METHODS.names()
+    assert list(data["budgets"]) == list(BUDGETS)
+    for name, b in BUDGETS.items():
+        assert data["budgets"][name]["env_steps"] == b.env_steps and data["budgets"][name]["seeds"] == b.seeds
+    for name, s in data["suites"].items():
+        assert s["tasks"] == list(SUITES.get(name).tasks) and set(s["default_tasks"]) <= set(s["tasks"])
+    for name, m in data["methods"].items():
+        assert m["policy"] == METHODS.get(name).policy and isinstance(m["config"], dict)
+
+
+def test_console_script_list_json():
+    proc = subprocess.run([str(BENCH), "list", "--json"], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert sorted(json.loads(proc.stdout)["methods"]) == METHODS.names()
+
+
+def test_console_script_user_error(tmp_path):
+    res = tmp_path / "res"
+    proc = subprocess.run([str(BENCH), "run", "--suite", "toyy", "--methods", "gaussian_ppo", "--results", str(res)],
+                          capture_output=True, text=True, timeout=120)
+    assert_user_error(proc.returncode, proc.stderr, "unknown suite 'toyy'", "Did you mean 'toy'?")
+    assert not res.exists()
+
+
+# ---------------------------------------------------------------------------------------------
+# bad input to `bench run`
+
+BASE = ["--suite", "toy", "--methods", "gaussian_ppo", "--budget", "smoke", "--seeds", "1", "--scheduler", "serial"]
+
+
+def _with(**kw) -> list[str]:
+    """BASE with options replaced (None drops one); underscores in names become dashes."""
+    opts = dict(zip(BASE[::2], BASE[1::2]))
+    for k, v in kw.items():
+        key = "--" + k.replace("_", "-")
+        if v is None:
+            opts.pop(key, None)
+        else:
+            opts[key] = v
+    return [x for kv in opts.items() for x in kv]
+
+
+CATALOG = {
+    "unknown-suite": (_with(suite="toyy"), ["unknown suite 'toyy'", "Did you mean 'toy'?"]),
+    "unknown-task": (_with(tasks="bandit,reachh"), ["unknown task 'reachh'", "Did you mean 'reach'?"]),
+    "unknown-method": (_with(methods="gaussian_pp"), ["unknown method 'gaussian_pp'", "Did you mean 'gaussian_ppo'?"]),
+    "bad-budget": (_with(budget="smok"), ["unknown budget 'smok'", "smoke, quick, standard, paper"]),
+    "malformed-set": (_with() + ["--set", "actor_lr"], ["malformed --set 'actor_lr'", "KEY=VALUE"]),
+    "malformed-set-empty-value": (_with() + ["--set", "actor_lr="], ["malformed --set"]),
+    "mistyped-set-key": (_with() + ["--set", "actor_lrr=1"], ["actor_lrr", "did you mean 'actor_lr'?"]),
+    "mistyped-prefixed-set-key": (_with() + ["--set", "gaussian_ppo.actor_lrr=1"],
+                                  ["actor_lrr", "did you mean 'gaussian_ppo.actor_lr'?"]),
+    "unselected-method-prefix": (_with() + ["--set", "nosuch.clip=1"], ["'nosuch' is not a selected method"]),
+    "bad-set-value": (_with() + ["--set", "actor_lr=fast"], ["actor_lr=fast", "float"]),
+    "bad-set-literal": (_with() + ["--set", "init=warm"], ["init=warm", "pretrained, scratch"]),
+    "unknown-policy-setting": (_with() + ["--set", "policy.lrr=1"], ["unknown policy setting 'lrr'"]),
+    "negative-seeds": (_with(seeds="-1"), ["--seeds must be a positive integer", "'-1'"]),
+    "zero-seeds": (_with(seeds="0"), ["--seeds must be a positive integer"]),
+    "non-integer-seeds": (_with(seeds="1.5"), ["--seeds must be a positive integer", "'1.5'"]),
+    "text-seeds": (_with(seeds="two"), ["--seeds must be a positive integer"]),
+    "empty-method-list": (_with(methods=","), ["empty method list"]),
+    "blank-method-list": (_with(methods=" "), ["empty method list"]),
+    "empty-task-list": (_with(tasks=","), ["empty task list"]),
+    "zero-workers": (_with(workers="0"), ["--workers must be a positive integer"]),
+    "zero-threads": (_with(threads="0"), ["--threads must be a positive integer"]),
+    "negative-gpus": (_with(gpus_per_trial="-1"), ["--gpus-per-trial must be >= 0"]),
+    "unknown-scheduler": (_with(scheduler="slurm"), ["invalid choice", "'slurm'"]),
+    "missing-suite": (_with(suite=None), ["--suite"]),
+    "unknown-flag": (_with() + ["--bogus"], ["unrecognized arguments: --bogus"]),
+}
+
+
+@pytest.mark.parametrize("case", CATALOG)
+def test_run_bad_input(case, capfd, tmp_path):
+    argv, needles = CATALOG[case]
+    res = tmp_path / "res"
+    rc, _, err = cli(capfd, "run", *argv, "--results", res)
+    assert_user_error(rc, err, *needles)
+    assert not (res / RESULTS_FILE).exists() and not list(tmp_path.rglob("*.parquet"))
+
+
+def test_unknown_command(capfd):
+    rc, _, err = cli(capfd, "frobnicate")
+    assert_user_error(rc, err, "invalid choice")
+
+
+def test_unwritable_results_dir(capfd, tmp_path):
+    blocker = tmp_path / "a-file"
+    blocker.write_text("not a directory")
+    rc, _, err = cli(capfd, "run", *BASE, "--results", blocker / "res")
+    assert_user_error(rc, err, "not writable", str(blocker / "res"))
+    assert blocker.read_text() == "not a directory" and not list(tmp_path.rglob("*.parquet"))
+
+
+def test_corrupt_results_left_untouched(capfd, tmp_path):
+    res = tmp_path / "res"
+    res.mkdir()
+    junk = b"PAR1 this is not a parquet file \x00\x01\x02"
+    (res / RESULTS_FILE).write_bytes(junk)
+    rc, _, err = cli(capfd, "run", *BASE, "--results", res)
+    assert_user_error(rc, err, "corrupt", RESULTS_FILE)
+    assert (res / RESULTS_FILE).read_bytes() == junk
+    assert sorted(p.name for p in res.iterdir() if p.name != ".lock") == [RESULTS_FILE]
+
+
+def test_incompatible_schema_version(capfd, tmp_path):
+    res = tmp_path / "res"
+    res.mkdir()
+    row = {c: None for c in COLUMNS} | {"trial_id": "x", "status": "ok", "schema_version": RESULTS_SCHEMA_VERSION + 1}
+    pd.DataFrame([row]).to_parquet(res / RESULTS_FILE, index=False)
+    before = (res / RESULTS_FILE).read_bytes()
+    rc, _, err = cli(capfd, "run", *BASE, "--results", res)
+    assert_user_error(rc, err, "schema version", str(RESULTS_SCHEMA_VERSION + 1), "new --results directory")
+    assert (res / RESULTS_FILE).read_bytes() == before
+
+
+@NO_CUDA
+@pytest.mark.parametrize("scheduler", ["serial", "ray"])
+def test_gpu_requested_without_cuda(scheduler, capfd, tmp_path):
+    res = tmp_path / "res"
+    t0 = time.monotonic()
+    rc, _, err = cli(capfd, "run", *_with(scheduler=scheduler), "--gpus-per-trial", "1", "--results", res)
+    assert_user_error(rc, err, "--gpus-per-trial", "CUDA")
+    assert time.monotonic() - t0 < 30
+    assert not list(tmp_path.rglob("*.parquet"))
+
+
+@pytest.mark.parametrize("address, needle", [("127.0.0.1:1", "cannot reach Ray cluster"),
+                                             ("ray://127.0.0.1:1", "cannot reach Ray cluster"),
+                                             ("no-port-here", "not HOST:PORT")])
+def test_unreachable_ray_address(address, needle, capfd, tmp_path):
+    import ray
+
+    res = tmp_path / "res"
+    t0 = time.monotonic()
+    rc, _, err = cli(capfd, "run", *_with(scheduler="ray"), "--ray-address", address, "--results", res)
+    assert_user_error(rc, err, needle, address)
+    assert time.monotonic() - t0 < 30, "an unreachable cluster must fail fast"
+    assert not ray.is_initialized()
+    assert not list(tmp_path.rglob("*.parquet"))
+
+
+# ---------------------------------------------------------------------------------------------
+# bench report / demos
+
+
+def test_report_without_results(capfd, tmp_path):
+    rc, _, err = cli(capfd, "report", "--results", tmp_path / "missing", "--out", tmp_path / "out")
+    assert_user_error(rc, err, "does not exist")
+    (tmp_path / "empty").mkdir()
+    rc, _, err = cli(capfd, "report", "--results", tmp_path / "empty", "--out", tmp_path / "out")
+    assert_user_error(rc, err, "no results")
+    assert not (tmp_path / "out" / "leaderboard.md").exists()
+
+
+def test_demos(capfd):
+    rc, out, err = cli(capfd, "demos", "--suite", "toy", "--tasks", "bandit", "--budget", "smoke")
+    assert rc == 0, err
+    assert out.startswith("toy/bandit: ") and f"{BUDGETS['smoke'].demo_episodes} episodes" in out
+    rc, _, err = cli(capfd, "demos", "--suite", "toy", "--tasks", "bandot")
+    assert_user_error(rc, err, "Did you mean 'bandit'?")

@@ -1,0 +1,247 @@
+"""Generic contract tests, parametrized over the registries at collection time: a newly registered
+method is smoke-tested on every toy task, a newly registered suite gets the spec checks."""
+
+from __future__ import annotations
+
+import io
+import math
+from dataclasses import fields
+
+import numpy as np
+import pytest
+import torch
+
+from bench.config import BUDGETS, Budget, get_budget, stable_hash
+from bench.errors import UserError
+from bench.registry import METHODS, SUITES
+from bench.trial import TrialSpec, build_method, config_hash, policy_settings, run_trial
+from suites.base import EnvSpec, Suite
+
+METHOD_NAMES = METHODS.names()
+SUITE_NAMES = SUITES.names()
+TOY_TASKS = tuple(SUITES.get("toy").tasks)
+# Determinism costs a fresh pretraining per method: run it on the toy task with the longest episodes
+# (multi-step episodes, terminations, truncations and carry-over between iterations); smoke runs all.
+LONGEST_TOY_TASK = max(TOY_TASKS, key=lambda t: SUITES.get("toy")().spec(t).max_episode_steps)
+REAL_SKIP = pytest.mark.skip(reason="real simulator: end-to-end runs live in the suite's own tests")
+
+_smoke_runs: dict[tuple[str, str], dict] = {}
+
+
+def _smoke(method: str, task: str) -> dict:
+    """One smoke trial per (method, toy task), shared by the tests below."""
+    if (method, task) not in _smoke_runs:
+        _smoke_runs[method, task] = run_trial(TrialSpec("toy", task, method, 0, "smoke"))
+    return _smoke_runs[method, task]
+
+
+def _without_timing(records: list[dict]) -> list[dict]:
+    return [{k: v for k, v in r.items() if k != "wall_s"} for r in records]
+
+
+# ---------------------------------------------------------------------------------------------
+# methods x toy tasks
+
+
+@pytest.mark.parametrize("task", TOY_TASKS)
+@pytest.mark.parametrize("method", METHOD_NAMES)
+def test_smoke_trial(method, task):
+    result = _smoke(method, task)
+    assert result["status"] == "ok", result["error"]
+    recs = result["records"]
+    budget = SUITES.get("toy")().budget(get_budget("smoke"))
+    assert len(recs) >= 2
+    assert recs[0]["env_steps"] == 0 and recs[0]["iteration"] == 0 and recs[0]["grad_steps"] == 0
+    assert recs[-1]["env_steps"] >= budget.env_steps
+    assert [r["eval_index"] for r in recs] == list(range(len(recs)))
+    steps = [r["env_steps"] for r in recs]
+    iters = [r["iteration"] for r in recs]
+    assert steps == sorted(steps) and len(set(steps)) == len(steps)
+    assert iters == sorted(iters) and len(set(iters)) == len(iters)
+    # group methods may skip every update on a task whose groups all tie, so no grad_steps > 0 here
+    assert [r["grad_steps"] for r in recs] == sorted(r["grad_steps"] for r in recs)
+    assert recs[-1]["nfe"] > 0
+    for r in recs:
+        assert r["eval_episodes"] == budget.eval_episodes
+        assert 0.0 <= r["success_rate"] <= 1.0
+        assert all(math.isfinite(r[k]) for k in ("return_mean", "return_std", "normalized_score", "wall_s"))
+        assert all(math.isfinite(v) for v in r["metrics"].values())
+    assert recs[-1]["metrics"], "train_iteration returned no metrics"
+    spec = TrialSpec("toy", task, method, 0, "smoke")
+    assert result["meta"]["config_hash"] == config_hash(spec)
+
+
+@pytest.mark.parametrize("task", [LONGEST_TOY_TASK])
+@pytest.mark.parametrize("method", METHOD_NAMES)
+def test_trial_deterministic(method, task, tmp_path, monkeypatch):
+    """A run that builds demos and pretrains in an empty cache agrees bit for bit (but for wall-clock
+    time) with the session's smoke run of the same spec, which found them cached (or built them)."""
+    second = _smoke(method, task)
+    monkeypatch.setenv("DIFFRL_BENCH_CACHE", str(tmp_path))
+    first = run_trial(TrialSpec("toy", task, method, 0, "smoke"))
+    assert first["status"] == "ok", first["error"]
+    assert any((tmp_path / "policies").rglob("*.pt")), "the fresh run should have written a checkpoint"
+    assert second["status"] == "ok", second["error"]
+    assert _without_timing(first["records"]) == _without_timing(second["records"])
+    assert first["meta"] == second["meta"]
+
+
+def _assert_same_state(a, b, path="state"):
+    if isinstance(a, torch.Tensor):
+        assert isinstance(b, torch.Tensor) and torch.equal(a, b), path
+    elif isinstance(a, dict):
+        assert isinstance(b, dict) and set(a) == set(b), path
+        for k in a:
+            _assert_same_state(a[k], b[k], f"{path}.{k}")
+    elif isinstance(a, (list, tuple)):
+        assert type(a) is type(b) and len(a) == len(b), path
+        for i, (x, y) in enumerate(zip(a, b)):
+            _assert_same_state(x, y, f"{path}[{i}]")
+    else:
+        assert a == b, path
+
+
+@pytest.mark.parametrize("task", TOY_TASKS)
+@pytest.mark.parametrize("method", METHOD_NAMES)
+def test_checkpoint_roundtrip(method, task):
+    spec = TrialSpec("toy", task, method, 0, "smoke")
+    trained, ctx_a = build_method(spec)
+    fresh, ctx_b = build_method(spec)
+    try:
+        trained.train_iteration()  # optimizer state, critics, schedules: whatever a method keeps
+        # One iteration may legitimately not move the policy (e.g. GRPO groups with zero variance),
+        # so also perturb every trainable parameter the method holds (frozen copies of the pretrained
+        # policy are rebuilt from the checkpoint); act() must then differ from a fresh copy.
+        gen = torch.Generator().manual_seed(7)
+        modules = [ctx_a.policy] + [v for v in vars(trained).values() if isinstance(v, torch.nn.Module)]
+        params = {id(p): p for m in modules for p in m.parameters() if p.requires_grad}
+        with torch.no_grad():
+            for p in params.values():
+                p.add_(0.05 * torch.randn(p.shape, generator=gen, dtype=p.dtype))
+        buf = io.BytesIO()
+        torch.save(trained.state_dict(), buf)
+        buf.seek(0)
+        raw = ctx_b.env.reset(np.arange(16) + 12345)
+        obs = ctx_b.normalizer.obs(torch.as_tensor(raw, dtype=torch.float32))
+
+        def act(method, ctx, deterministic):
+            ctx.generator.manual_seed(2024)
+            with torch.inference_mode():
+                return method.act(obs, deterministic).clone()
+
+        assert not torch.equal(act(trained, ctx_a, True), act(fresh, ctx_b, True)), \
+            "perturbing the method's modules left act() unchanged: the round trip would prove nothing"
+        fresh.load_state_dict(torch.load(buf, weights_only=False))
+        for deterministic in (True, False):
+            assert torch.equal(act(trained, ctx_a, deterministic), act(fresh, ctx_b, deterministic))
+        _assert_same_state(trained.state_dict(), fresh.state_dict())
+    finally:
+        ctx_a.env.close(), ctx_b.env.close()
+
+
+@pytest.mark.parametrize("method", METHOD_NAMES)
+def test_method_declares_contract(method):
+    cls = METHODS.get(method)
+    assert cls.name == method
+    assert cls.policy in ("diffusion", "gaussian")
+    cfg = cls.Config()
+    names = {f.name for f in fields(cfg)}
+    assert cls.n_envs(cfg) >= 1
+    for key, preset in cls.presets.items():
+        unknown = set(preset) - names
+        assert not unknown, f"preset {key!r} sets unknown fields {unknown}"
+    stable_hash(cfg)  # JSON-able
+
+
+# ---------------------------------------------------------------------------------------------
+# suites
+
+
+@pytest.mark.parametrize("suite_name", SUITE_NAMES)
+def test_suite_spec_consistent(suite_name):
+    cls = SUITES.get(suite_name)
+    suite = cls()
+    assert isinstance(suite, Suite) and cls.name == suite_name
+    tasks = tuple(suite.tasks)
+    assert tasks and len(set(tasks)) == len(tasks)
+    assert suite.default_tasks and set(suite.default_tasks) <= set(tasks)
+    assert isinstance(suite.family, str) and suite.family
+    assert isinstance(suite.eval_rule, str) and suite.eval_rule, "every suite states its evaluation protocol"
+    for task in tasks:
+        spec = suite.spec(task)
+        assert isinstance(spec, EnvSpec) and spec.task == task
+        assert spec.obs_dim >= 1 and spec.act_dim >= 1 and spec.max_episode_steps >= 1
+        assert 1 <= spec.act_steps <= spec.horizon_steps
+        assert spec.score in ("success", "return")
+        if spec.score == "return":
+            assert spec.return_expert > spec.return_random
+        assert (spec.obs_low is None) == (spec.obs_high is None)
+        if spec.obs_low is not None:
+            assert len(spec.obs_low) == len(spec.obs_high) == spec.obs_dim
+            assert all(lo < hi for lo, hi in zip(spec.obs_low, spec.obs_high))
+        policy_settings(suite, task, {})  # the suite's policy overrides are valid settings
+        stable_hash(suite.demo_provenance(task))  # JSON-able: part of the demo cache key
+        ref = np.array([spec.return_random, spec.return_expert])
+        norm = suite.normalized_score(task, ref, np.array([False, True]))
+        assert norm.shape == (2,) and np.all(np.isfinite(norm))
+        if type(suite).normalized_score is Suite.normalized_score:
+            np.testing.assert_allclose(norm, [0.0, 100.0])
+    for name, budget in BUDGETS.items():
+        b = suite.budget(budget)
+        assert isinstance(b, Budget) and b.name == name
+        assert 0 < b.eval_every <= b.env_steps
+        assert b.eval_episodes >= 1 and b.demo_episodes >= 1 and b.seeds >= 1 and b.pretrain_steps >= 0
+
+
+@pytest.mark.parametrize("suite_name", SUITE_NAMES)
+def test_resolve_tasks(suite_name):
+    suite = SUITES.get(suite_name)()
+    first = suite.tasks[0]
+    assert suite.resolve_tasks(None) == list(suite.default_tasks)
+    assert suite.resolve_tasks("all") == list(suite.tasks)
+    assert suite.resolve_tasks(f" {first} ,{first}") == [first]
+    with pytest.raises(UserError) as err:
+        suite.resolve_tasks(f"{first},{first}x")
+    msg = str(err.value)
+    assert f"{first}x" in msg and suite_name in msg and f"Did you mean {first!r}" in msg
+    with pytest.raises(UserError) as err:
+        suite.resolve_tasks("qqqqqqqqqq")
+    assert "Did you mean" not in str(err.value) and all(t in str(err.value) for t in suite.tasks)
+    with pytest.raises(UserError):
+        suite.resolve_tasks(" , ")
+
+
+def _toy_only(names):
+    return [n if n == "toy" else pytest.param(n, marks=REAL_SKIP) for n in names]
+
+
+@pytest.mark.parametrize("suite_name", _toy_only(SUITE_NAMES))
+def test_suite_smoke_trial(suite_name):
+    suite = SUITES.get(suite_name)()
+    method = "gaussian_ppo" if "gaussian_ppo" in METHOD_NAMES else METHOD_NAMES[0]
+    task = suite.default_tasks[0]
+    result = _smoke(method, task) if suite_name == "toy" else run_trial(TrialSpec(suite_name, task, method, 0, "smoke"))
+    assert result["status"] == "ok", result["error"]
+
+
+@pytest.mark.parametrize("suite_name", _toy_only(SUITE_NAMES))
+def test_suite_env_contract(suite_name):
+    """Identical state ids give bitwise-identical starts, across env instances and seeds."""
+    suite = SUITES.get(suite_name)()
+    for task in suite.tasks:
+        spec = suite.spec(task)
+        env, other = suite.make_env(task, 4, seed=0), suite.make_env(task, 1, seed=99)
+        try:
+            obs = env.reset(np.array([5, 5, 9, 9]))
+            assert obs.shape == (4, spec.obs_dim)
+            assert np.array_equal(obs[0], obs[1]) and np.array_equal(obs[2], obs[3])
+            assert not np.array_equal(obs[0], obs[2])
+            assert np.array_equal(other.reset(np.array([5]))[0], obs[0])
+            res = env.step_chunk(np.zeros((4, spec.act_steps, spec.act_dim)))
+            assert res.obs.shape == res.final_obs.shape == (4, spec.obs_dim)
+            for a in (res.reward, res.terminated, res.truncated, res.success, res.steps):
+                assert a.shape == (4,)
+            assert np.all((res.steps >= 1) & (res.steps <= spec.act_steps))
+            assert not np.any(res.terminated & res.truncated)
+        finally:
+            env.close(), other.close()
