@@ -89,6 +89,13 @@ class Normalizer(torch.nn.Module):
     def _fwd(x, lo, hi):
         return 2 * (x - lo) / torch.clamp(hi - lo, min=1e-6) - 1
 
+    def tile(self, cond_steps: int) -> Normalizer:
+        """The same map for observation histories of cond_steps stacked observations."""
+        if cond_steps == 1:
+            return self
+        return Normalizer(self.obs_low.repeat(cond_steps), self.obs_high.repeat(cond_steps), self.act_low,
+                          self.act_high)
+
     def obs(self, x: torch.Tensor) -> torch.Tensor:
         return self._fwd(x, self.obs_low, self.obs_high)
 
@@ -101,13 +108,17 @@ class Normalizer(torch.nn.Module):
         return (torch.clamp(a, -1.0, 1.0) + 1) / 2 * span + self.act_low
 
 
-def chunk_dataset(episodes: list[Episode], horizon_steps: int) -> tuple[np.ndarray, np.ndarray]:
-    """(obs, action chunks) pairs: obs (N, obs_dim), chunks (N, Ta, act_dim). Chunks never cross an
-    episode end; the last chunks of an episode are padded by repeating its final action."""
+def chunk_dataset(episodes: list[Episode], horizon_steps: int, cond_steps: int = 1,
+                  stride: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """(obs, action chunks) pairs: obs (N, cond_steps * obs_dim), chunks (N, Ta, act_dim). Chunks never
+    cross an episode end; the last chunks of an episode are padded by repeating its final action.
+    With cond_steps To > 1, obs stacks the observations at t - (To-1) stride, ..., t (the policy's
+    decision points, `stride` = act_steps apart), repeating the first one before the episode start."""
     obs, chunks = [], []
     for e in episodes:
         T = len(e)
         idx = np.minimum(np.arange(T)[:, None] + np.arange(horizon_steps)[None], T - 1)  # (T, Ta)
-        obs.append(e.observations)
+        hist = np.maximum(np.arange(T)[:, None] - stride * np.arange(cond_steps - 1, -1, -1)[None], 0)
+        obs.append(e.observations[hist].reshape(T, -1))
         chunks.append(e.actions[idx])
     return np.concatenate(obs).astype(np.float32), np.concatenate(chunks).astype(np.float32)

@@ -38,10 +38,11 @@ class ChunkConfig:
 
     horizon_steps: int | None = None  # Ta predicted
     act_steps: int | None = None  # executed per env step
+    cond_steps: int | None = None  # To: observation history length
 
     def apply(self, spec):
         return replace(spec, horizon_steps=self.horizon_steps or spec.horizon_steps,
-                       act_steps=self.act_steps or spec.act_steps)
+                       act_steps=self.act_steps or spec.act_steps, cond_steps=self.cond_steps or spec.cond_steps)
 
 
 @dataclass(frozen=True)
@@ -98,7 +99,7 @@ def pretrain(suite, task: str, spec, family: str, settings: PolicySettings, step
     with torch.random.fork_rng():  # initial weights depend on the pretraining seed only, never on the caller
         torch.manual_seed(seed)
         policy = build_policy(family, settings, spec)
-    normalizer = Normalizer.from_episodes(episodes)
+    normalizer = Normalizer.from_episodes(episodes).tile(spec.cond_steps)
     if path.exists():
         blob = torch.load(path, weights_only=False)
         policy.load_state_dict(blob["policy"])
@@ -119,7 +120,7 @@ def _fit(policy, normalizer, episodes, spec, cfg: PretrainConfig, steps: int, se
     order = np.random.default_rng(seed).permutation(len(episodes))
     train_eps = [episodes[i] for i in order[n_hold:]]
     hold_eps = [episodes[i] for i in order[:n_hold]]
-    obs, chunks = _to_tensors(train_eps, spec, normalizer)
+    obs, chunks = demo_tensors(train_eps, spec, normalizer)
     opt = torch.optim.AdamW(policy.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     ema = copy.deepcopy(policy)
     policy.train()
@@ -139,13 +140,14 @@ def _fit(policy, normalizer, episodes, spec, cfg: PretrainConfig, steps: int, se
     policy.nfe = 0
     info = {"bc_steps": steps, "train_loss": float(_eval_loss(policy, obs, chunks, seed))}
     if hold_eps:
-        info["heldout_loss"] = float(_eval_loss(policy, *_to_tensors(hold_eps, spec, normalizer), seed))
+        info["heldout_loss"] = float(_eval_loss(policy, *demo_tensors(hold_eps, spec, normalizer), seed))
     policy.nfe = 0
     return info
 
 
-def _to_tensors(episodes, spec, normalizer):
-    obs, chunks = chunk_dataset(episodes, spec.horizon_steps)
+def demo_tensors(episodes, spec, normalizer):
+    """Normalized (obs (N, obs_dim), chunks (N, Ta, Da)) of demo episodes for the policy-facing spec."""
+    obs, chunks = chunk_dataset(episodes, spec.horizon_steps, spec.cond_steps, spec.act_steps)
     return normalizer.obs(torch.as_tensor(obs)), normalizer.act(torch.as_tensor(chunks))
 
 

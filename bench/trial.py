@@ -25,6 +25,7 @@ from bench.registry import METHODS, SUITES
 from bench.rollout import Counters, evaluate
 from bench.seeding import derive_seed, seed_everything
 from methods.base import TrialContext
+from suites.base import ObsHistory, stacked_spec
 
 TIMING_COLUMNS = ("wall_s", "finished_at")  # the only columns that differ between identical runs
 VOLATILE_COLUMNS = TIMING_COLUMNS + ("attempts",)  # ... and between runs where Ray lost a worker
@@ -126,7 +127,8 @@ def config_hash(spec: TrialSpec) -> str:
 def _build(spec: TrialSpec):
     torch.set_num_threads(spec.threads)
     suite, method_cls, budget, cfg, settings = trial_config(spec)
-    env_spec = settings.chunk.apply(suite.spec(spec.task))
+    raw_spec = settings.chunk.apply(suite.spec(spec.task))
+    env_spec = stacked_spec(raw_spec)  # what the policy sees
     gen = seed_everything(derive_seed(spec.suite, spec.task, spec.method, spec.seed, "torch"))
 
     from_scratch = getattr(cfg, "init", "pretrained") == "scratch"
@@ -140,12 +142,19 @@ def _build(spec: TrialSpec):
             budget.demo_episodes, derive_seed(spec.suite, spec.task, spec.seed, "pretrain"))
     counters = Counters()
     env = suite.make_env(spec.task, method_cls.n_envs(cfg), derive_seed(spec.suite, spec.task, spec.seed, "env"))
-    env.spec = env_spec  # the chunk the policy emits (see ChunkConfig)
+    env = _wrap(env, raw_spec)
     ctx = TrialContext(suite, spec.task, env_spec, budget, spec.seed, env, normalizer, policy, gen, counters,
                        derive_seed(spec.suite, spec.task, spec.seed, "groups"), not from_scratch,
                        env_seed=derive_seed(spec.suite, spec.task, spec.seed, "env"))
+    ctx.raw_spec = raw_spec
     method = method_cls(cfg, ctx)
     return method, ctx, cfg, settings, pre_info
+
+
+def _wrap(env, raw_spec):
+    """Apply the trial's chunk override and, for To > 1, observation history to a suite's env."""
+    env.spec = raw_spec  # act_steps may be overridden (ChunkConfig); obs_dim stays the env's own
+    return ObsHistory(env, raw_spec) if raw_spec.cond_steps > 1 else env
 
 
 def build_method(spec: TrialSpec):
@@ -162,7 +171,7 @@ def _run(spec: TrialSpec, t0: float):
     policy, normalizer, counters, env = ctx.policy, ctx.normalizer, ctx.counters, ctx.env
     n_eval = min(budget.eval_episodes, getattr(suite, "max_eval_envs", 64))
     eval_env = suite.make_env(spec.task, n_eval, derive_seed(spec.suite, spec.task, "eval-env"))
-    eval_env.spec = env_spec
+    eval_env = _wrap(eval_env, ctx.raw_spec)
     eval_ids = derive_seed(spec.suite, spec.task, "eval") + np.arange(budget.eval_episodes)
     eval_gen = torch.Generator()
     records: list[dict[str, Any]] = []

@@ -48,6 +48,7 @@ class TrialContext:
     group_state_seed: int  # base for the state ids of group rollouts
     pretrained: bool = True
     env_seed: int = 0
+    raw_spec: EnvSpec | None = None  # the suite env's own spec (spec above is policy-facing: To stacked)
     collectors: list[StepCollector] = field(default_factory=list)
 
     def step_collector(self) -> StepCollector:

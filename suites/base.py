@@ -30,6 +30,7 @@ class EnvSpec:
     obs_low: tuple[float, ...] | None = None  # bounds used to normalize when no demos exist
     obs_high: tuple[float, ...] | None = None
     eval_deterministic: bool = True  # evaluation samples near-deterministically (see policies)
+    cond_steps: int = 1  # To: observations the policy is conditioned on (see ObsHistory)
 
 
 @dataclass
@@ -70,6 +71,46 @@ class ChunkVecEnv(ABC):
 
     def close(self) -> None:  # noqa: B027 - optional hook
         pass
+
+
+def stacked_spec(spec: EnvSpec) -> EnvSpec:
+    """The policy-facing spec of an env wrapped in ObsHistory: obs_dim and bounds tiled To times."""
+    To = spec.cond_steps
+    if To == 1:
+        return spec
+    tile = (lambda b: None if b is None else tuple(b) * To)  # noqa: E731
+    return replace(spec, obs_dim=spec.obs_dim * To, obs_low=tile(spec.obs_low), obs_high=tile(spec.obs_high))
+
+
+class ObsHistory(ChunkVecEnv):
+    """Observation-history conditioning: the policy sees its last To decision-point observations,
+    oldest first, flattened to (n_envs, To * obs_dim); a new episode starts with To copies of its
+    first observation."""
+
+    def __init__(self, env: ChunkVecEnv, spec: EnvSpec):
+        self.env, self.num_envs, self.spec = env, env.num_envs, stacked_spec(spec)
+        self.To = spec.cond_steps
+        self.hist = np.zeros((env.num_envs, self.To, spec.obs_dim))
+
+    def reseed(self, seed):
+        self.env.reseed(seed)
+
+    def reset(self, state_ids=None):
+        obs = self.env.reset(state_ids)
+        self.hist[:] = obs[:, None]
+        return self.hist.reshape(self.num_envs, -1).copy()
+
+    def step_chunk(self, actions):
+        res = self.env.step_chunk(actions)
+        final = np.concatenate([self.hist[:, 1:], res.final_obs[:, None]], 1)
+        ended = res.terminated | res.truncated
+        self.hist = np.where(ended[:, None, None], res.obs[:, None], final)
+        res.final_obs = final.reshape(self.num_envs, -1)
+        res.obs = self.hist.reshape(self.num_envs, -1).copy()
+        return res
+
+    def close(self):
+        self.env.close()
 
 
 class GymChunkVecEnv(ChunkVecEnv):

@@ -18,7 +18,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from bench.policies.nets import DenoiserMLP
+from bench.policies.nets import DenoiserMLP, DenoiserUNet1D
 
 Kind = Literal["ddpm", "ddim", "sde", "ode"]
 
@@ -96,7 +96,9 @@ class NoiseChain:
 @dataclass(frozen=True)
 class DiffusionConfig:
     denoising_steps: int = 20  # K
-    denoiser_dims: tuple[int, ...] = (512, 512, 512)
+    denoiser: Literal["mlp", "unet"] = "mlp"  # DPPO's residual MLP, or a 1-D temporal U-Net for long chunks
+    denoiser_dims: tuple[int, ...] = (512, 512, 512)  # MLP widths
+    unet_dims: tuple[int, ...] = (64, 128, 256)  # U-Net channels per level
     time_dim: int = 16
     activation: str = "relu"
     residual: bool = True
@@ -107,8 +109,11 @@ class DiffusionPolicy(nn.Module):
     def __init__(self, cfg: DiffusionConfig, obs_dim: int, act_dim: int, horizon_steps: int, act_steps: int):
         super().__init__()
         self.cfg, self.act_steps = cfg, act_steps
-        self.net = DenoiserMLP(obs_dim, horizon_steps, act_dim, cfg.denoiser_dims, cfg.time_dim,
-                               cfg.activation, cfg.residual)
+        if cfg.denoiser == "unet":
+            self.net = DenoiserUNet1D(obs_dim, horizon_steps, act_dim, cfg.unet_dims)
+        else:
+            self.net = DenoiserMLP(obs_dim, horizon_steps, act_dim, cfg.denoiser_dims, cfg.time_dim,
+                                   cfg.activation, cfg.residual)
         ab = np.cumprod(1 - cosine_betas(cfg.denoising_steps))
         self.register_buffer("alphas_cumprod", torch.tensor(np.append(ab, 1.0), dtype=torch.float32))
         self.shape = (horizon_steps, act_dim)

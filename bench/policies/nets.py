@@ -72,3 +72,55 @@ class Critic(nn.Module):
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         """obs (B, obs_dim) -> V (B,)."""
         return self.net(obs).squeeze(-1)
+
+
+class _FiLMBlock(nn.Module):
+    """Two Conv1d-GroupNorm-Mish layers; the condition scales and shifts the first one's output."""
+
+    def __init__(self, c_in: int, c_out: int, cond_dim: int, kernel: int, groups: int):
+        super().__init__()
+        g = min(groups, c_out)
+        self.conv1 = nn.Sequential(nn.Conv1d(c_in, c_out, kernel, padding=kernel // 2), nn.GroupNorm(g, c_out),
+                                   nn.Mish())
+        self.conv2 = nn.Sequential(nn.Conv1d(c_out, c_out, kernel, padding=kernel // 2), nn.GroupNorm(g, c_out),
+                                   nn.Mish())
+        self.film = nn.Sequential(nn.Mish(), nn.Linear(cond_dim, 2 * c_out))
+        self.skip = nn.Conv1d(c_in, c_out, 1) if c_in != c_out else nn.Identity()
+
+    def forward(self, x, cond):
+        scale, shift = self.film(cond).unsqueeze(-1).chunk(2, dim=1)
+        return self.conv2(self.conv1(x) * (1 + scale) + shift) + self.skip(x)
+
+
+class DenoiserUNet1D(nn.Module):
+    """1-D temporal U-Net over the action chunk (after Chi et al.'s Diffusion Policy), conditioned by
+    FiLM on [time embedding, obs]; for longer chunks. Levels halve the chunk length while it is > 1."""
+
+    def __init__(self, obs_dim: int, horizon_steps: int, act_dim: int, dims: tuple[int, ...] = (64, 128, 256),
+                 time_dim: int = 32, kernel: int = 5, groups: int = 8):
+        super().__init__()
+        self.shape = (horizon_steps, act_dim)
+        self.time = nn.Sequential(SinusoidalEmbedding(time_dim), nn.Linear(time_dim, 4 * time_dim), nn.Mish(),
+                                  nn.Linear(4 * time_dim, time_dim))
+        cond = time_dim + obs_dim
+        chans = [act_dim, *dims]
+        self.down = nn.ModuleList(_FiLMBlock(a, b, cond, kernel, groups) for a, b in zip(chans[:-1], chans[1:]))
+        self.mid = _FiLMBlock(dims[-1], dims[-1], cond, kernel, groups)
+        self.up = nn.ModuleList(_FiLMBlock(a + b, a, cond, kernel, groups) for a, b in zip(dims[:-1], dims[1:]))
+        self.out = nn.Conv1d(dims[0], act_dim, 1)
+
+    def forward(self, x: torch.Tensor, t: torch.Tensor, obs: torch.Tensor) -> torch.Tensor:
+        """x (B, Ta, Da), t (B,), obs (B, obs_dim) -> eps (B, Ta, Da)."""
+        cond = torch.cat([self.time(t), obs.flatten(1)], dim=-1)
+        h, skips = x.transpose(1, 2), []
+        for i, block in enumerate(self.down):
+            h = block(h, cond)
+            if i < len(self.down) - 1:
+                skips.append(h)
+                h = nn.functional.max_pool1d(h, 2, ceil_mode=True) if h.shape[-1] > 1 else h
+        h = self.mid(h, cond)
+        for block in reversed(self.up):
+            skip = skips.pop()
+            h = nn.functional.interpolate(h, size=skip.shape[-1], mode="nearest")
+            h = block(torch.cat([h, skip], dim=1), cond)
+        return self.out(h).transpose(1, 2)

@@ -1,0 +1,58 @@
+"""Policy options shared by every method: U-Net denoiser, observation history, chunk overrides."""
+
+import numpy as np
+import pytest
+import torch
+
+from bench.data import Episode, chunk_dataset
+from bench.policies.nets import DenoiserUNet1D
+from bench.trial import TrialSpec, build_method, run_trial
+from suites.base import ObsHistory
+from suites.toy import ToySuite
+
+
+@pytest.mark.parametrize("Ta", [1, 4, 5, 16])
+def test_unet_shapes_and_gradient(Ta):
+    net = DenoiserUNet1D(7, Ta, 3, dims=(16, 32, 64))
+    x = torch.randn(5, Ta, 3, requires_grad=True)
+    y = net(x, torch.randint(0, 20, (5,)), torch.randn(5, 7))
+    assert y.shape == (5, Ta, 3)
+    y.square().sum().backward()
+    assert x.grad.abs().sum() > 0 and all(p.grad is not None for p in net.parameters())
+
+
+def test_chunk_dataset_history_and_padding():
+    obs = np.arange(6, dtype=float)[:, None] * np.ones((1, 2))
+    ep = Episode(obs, np.arange(6, dtype=float)[:, None], np.zeros(6), True, True)
+    o, a = chunk_dataset([ep], horizon_steps=3, cond_steps=3, stride=2)
+    assert o.shape == (6, 6) and a.shape == (6, 3, 1)
+    assert o[:, ::2].tolist() == [[0, 0, 0], [0, 0, 1], [0, 0, 2], [0, 1, 3], [0, 2, 4], [1, 3, 5]]
+    assert a[:, :, 0].tolist()[-2:] == [[4, 5, 5], [5, 5, 5]]  # padded with the final action, never crossing
+
+
+def test_obs_history_stacks_decision_points_and_restarts_on_episode_end():
+    suite = ToySuite()
+    spec = suite.spec("reach").__class__(**{**suite.spec("reach").__dict__, "cond_steps": 2})
+    env = ObsHistory(suite.make_env("reach", 3, 0), spec)
+    o0 = env.reset(np.array([1, 1, 2]))
+    assert o0.shape == (3, 8) and np.array_equal(o0[:, :4], o0[:, 4:])
+    res = env.step_chunk(np.full((3, 4, 2), 0.5))
+    assert np.array_equal(res.obs[:, :4], o0[:, 4:])  # oldest first: previous decision point
+    assert np.array_equal(res.final_obs[:, 4:], env.env.obs) or res.terminated.any()
+    bandit = ObsHistory(suite.make_env("bandit", 2, 0), suite.spec("bandit").__class__(
+        **{**suite.spec("bandit").__dict__, "cond_steps": 2}))
+    bandit.reset()
+    r = bandit.step_chunk(np.zeros((2, 1, 2)))  # every bandit episode ends after one step
+    assert np.array_equal(r.obs[:, :2], r.obs[:, 2:])
+
+
+@pytest.mark.parametrize("sets", [
+    (("policy.denoiser", "unet"), ("policy.unet_dims", "16,32"), ("policy.horizon_steps", "8")),
+    (("policy.cond_steps", "2"),),
+])
+def test_trial_runs_with_policy_options(sets):
+    r = run_trial(TrialSpec("toy", "reach", "dppo", 0, "smoke", sets))
+    assert r["status"] == "ok", r["error"]
+    method, ctx = build_method(TrialSpec("toy", "reach", "dppo", 0, "smoke", sets))
+    assert ctx.env.reset().shape[1] == ctx.spec.obs_dim
+    ctx.env.close()
