@@ -29,11 +29,10 @@ from typing import Literal
 import numpy as np
 import torch
 
-from bench.data import chunk_dataset
 from bench.groups import group_rollout
 from bench.policies.diffusion import SamplerConfig
 from bench.ppo import chain_step_loss, mean_stats, minibatches
-from bench.pretrain import get_demos
+from bench.pretrain import demo_tensors, get_demos
 from bench.registry import register_method
 from methods.base import Method
 
@@ -86,25 +85,24 @@ class DLPO(Method):
                                      cfg.min_logprob_std, logprob_reduce=cfg.logprob_reduce)
         self.ts = self.actor.timesteps(self.sampler)
         self.opt = torch.optim.Adam(self.actor.net.parameters(), lr=cfg.actor_lr)
-        self.demo_obs = self.demo_act = None
-        if cfg.penalty_mode == "additive" and cfg.beta > 0:
-            self.demo_obs, self.demo_act = self.load_demos()
+        # (obs, chunks) of the demonstrations, kept in a tuple: derived data, not checkpointed state
+        self.demos = self.load_demos() if cfg.penalty_mode == "additive" and cfg.beta > 0 else None
         self.iteration = 0
 
     def load_demos(self) -> tuple[torch.Tensor, torch.Tensor]:
-        """The trial's demonstrations (the pretraining set, cached), chunked with the policy's horizon and
-        normalized: obs (N, obs_dim), chunks (N, Ta, Da)."""
+        """The trial's demonstrations (the cached pretraining set), chunked and normalized exactly as
+        pretraining does (`bench.pretrain.demo_tensors`, the policy-facing spec: its horizon and
+        observation history): obs (N, obs_dim), chunks (N, Ta, Da)."""
         episodes, _ = get_demos(self.ctx.suite, self.ctx.task, self.ctx.budget.demo_episodes)
-        obs, chunks = chunk_dataset(episodes, self.actor.shape[0])
-        return self.ctx.normalizer.obs(torch.as_tensor(obs)), self.ctx.normalizer.act(torch.as_tensor(chunks))
+        return demo_tensors(episodes, self.ctx.spec, self.ctx.normalizer)
 
     # --- loss pieces ------------------------------------------------------------------------
     def demo_loss(self, generator: torch.Generator) -> torch.Tensor:
         """DiffusionPolicy.bc_loss on a random batch of demo chunks (indices, then k and eps, drawn
         from `generator`)."""
-        n = len(self.demo_obs)
-        idx = torch.randint(0, n, (min(self.cfg.bc_batch_size, n),), generator=generator)
-        return self.actor.bc_loss(self.demo_obs[idx], self.demo_act[idx], generator)
+        obs, chunks = self.demos
+        idx = torch.randint(0, len(obs), (min(self.cfg.bc_batch_size, len(obs)),), generator=generator)
+        return self.actor.bc_loss(obs[idx], chunks[idx], generator)
 
     @torch.no_grad()
     def shaping_penalty(self, obs, a0, j, generator: torch.Generator) -> torch.Tensor:
@@ -137,7 +135,7 @@ class DLPO(Method):
                 log_ratio = new_logp - old_logp
                 kl = ((log_ratio.exp() - 1) - log_ratio).mean().item()
             st = {"pg_loss": loss.item(), "approx_kl": kl, "clipfrac": 0.0}
-        if self.demo_obs is not None:
+        if self.demos is not None:
             bc = self.demo_loss(gen)
             loss = loss + cfg.beta * bc
             stats["bc_loss"] = bc.item()
@@ -184,11 +182,3 @@ class DLPO(Method):
                 stats.append(st)
         return {**batch.metrics(), **mean_stats(stats), "nfe_rollout": float(nfe_rollout),
                 "nfe_update": float(self.actor.nfe - nfe0 - nfe_rollout)}
-
-    def state_dict(self):
-        return {"policy": self.actor.state_dict(), "opt": self.opt.state_dict(), "iteration": self.iteration}
-
-    def load_state_dict(self, state):
-        self.actor.load_state_dict(state["policy"])
-        self.opt.load_state_dict(state["opt"])
-        self.iteration = state["iteration"]

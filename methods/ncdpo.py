@@ -20,6 +20,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Literal
 
+import numpy as np
 import torch
 
 from bench.advantage import RunningReturnStd
@@ -40,11 +41,11 @@ class NCDPOConfig:
     sampler: Literal["ddpm", "ddim"] = "ddpm"
     sampler_steps: int | None = None  # None = K; ddim can skip steps (a shorter graph)
     eta: float = 1.0  # ddim only
-    actor_lr: float = 1e-4
+    actor_lr: float = 1e-4  # DPPO gym (3e-4 learns the bandit faster but was unstable on reach)
     critic_lr: float = 1e-3
     gamma: float = 0.99  # per chunk step
     gae_lambda: float = 0.95
-    clip: float = 0.01  # matches the mean reduction (~0.1-0.2 with "sum")
+    clip: float = 0.1  # one ratio per env step carries the whole chain's change (DPPO: 0.01 per step)
     logprob_reduce: Literal["mean", "sum"] = "mean"
     vf_coef: float = 0.5
     target_kl: float | None = 1.0
@@ -140,17 +141,9 @@ class NCDPO(Method):
             stats.append({**st, "v_loss": v_loss.item()})
             if cfg.target_kl is not None and st["approx_kl"] > cfg.target_kl:
                 break
-        return {**mean_stats(stats), "nfe_rollout": float(nfe_rollout),
-                "nfe_update": float(self.actor.nfe - nfe0 - nfe_rollout)}
-
-    def state_dict(self):
-        return {"policy": self.actor.state_dict(), "critic": self.critic.state_dict(),
-                "actor_opt": self.actor_opt.state_dict(), "critic_opt": self.critic_opt.state_dict(),
-                "iteration": self.iteration}
-
-    def load_state_dict(self, state):
-        self.actor.load_state_dict(state["policy"])
-        self.critic.load_state_dict(state["critic"])
-        self.actor_opt.load_state_dict(state["actor_opt"])
-        self.critic_opt.load_state_dict(state["critic_opt"])
-        self.iteration = state["iteration"]
+        out = {**mean_stats(stats), "nfe_rollout": float(nfe_rollout),
+               "nfe_update": float(self.actor.nfe - nfe0 - nfe_rollout)}
+        if batch.episode_returns:  # rollout episodes that ended in this batch (training noise included)
+            out.update(train_return=float(np.mean(batch.episode_returns)),
+                       train_success=float(np.mean(batch.episode_successes)))
+        return out
