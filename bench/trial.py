@@ -180,7 +180,9 @@ def _run(spec: TrialSpec, t0: float):
     def evaluate_now(iteration: int, metrics: dict[str, float]):
         nonlocal nfe_eval
         nfe_before = policy.nfe
-        eval_gen.manual_seed(derive_seed(spec.suite, spec.task, spec.seed, "eval-noise", len(records)))
+        # common random numbers: every evaluation of a trial uses the same states and the same noise,
+        # so differences between evaluation points are not sampling noise
+        eval_gen.manual_seed(derive_seed(spec.suite, spec.task, spec.seed, "eval-noise"))
         saved = ctx.generator
         ctx.generator = eval_gen
         with torch.inference_mode():
