@@ -1,0 +1,133 @@
+"""`metaworld`: the 50 Meta-World v3 single tasks (MT1), default the MT10 set.
+
+- Observation 39 (goal observable), action 4 in [-1, 1], 500-step episodes (ALGORITHMS.md §8).
+- Initial states: state id k -> train task k % 50 of `metaworld.MT1(name, seed=0)`, set with task
+  sampling on reset switched off (bitwise identical across envs and processes). Fresh resets draw
+  ids from the vector env's RNG, so every episode starts in one of the benchmark's 50 MT1 states.
+- Success: info["success"] at any step; episodes never terminate, they are truncated at 500.
+- Demos: the scripted `metaworld.policies` expert with N(0, 0.3^2) action noise, clipped to [-1, 1],
+  from seeded states. A demo ends 10 steps after its first success (or at 500 steps): later steps
+  only hover and would dominate the data. 10 demos per task under every budget keep BC imperfect.
+"""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import replace
+from functools import cache
+
+import numpy as np
+
+from bench.config import Budget
+from bench.data import Episode
+from bench.errors import UserError
+from bench.registry import register_suite
+from suites.base import EnvSpec, GymChunkVecEnv, Suite, preserved_global_rng
+
+TASKS = (
+    "assembly-v3", "basketball-v3", "bin-picking-v3", "box-close-v3", "button-press-topdown-v3",
+    "button-press-topdown-wall-v3", "button-press-v3", "button-press-wall-v3", "coffee-button-v3",
+    "coffee-pull-v3", "coffee-push-v3", "dial-turn-v3", "disassemble-v3", "door-close-v3", "door-lock-v3",
+    "door-open-v3", "door-unlock-v3", "drawer-close-v3", "drawer-open-v3", "faucet-close-v3",
+    "faucet-open-v3", "hammer-v3", "hand-insert-v3", "handle-press-side-v3", "handle-press-v3",
+    "handle-pull-side-v3", "handle-pull-v3", "lever-pull-v3", "peg-insert-side-v3", "peg-unplug-side-v3",
+    "pick-out-of-hole-v3", "pick-place-v3", "pick-place-wall-v3", "plate-slide-back-side-v3",
+    "plate-slide-back-v3", "plate-slide-side-v3", "plate-slide-v3", "push-back-v3", "push-v3",
+    "push-wall-v3", "reach-v3", "reach-wall-v3", "shelf-place-v3", "soccer-v3", "stick-pull-v3",
+    "stick-push-v3", "sweep-into-v3", "sweep-v3", "window-close-v3", "window-open-v3",
+)
+MT10 = ("reach-v3", "push-v3", "pick-place-v3", "door-open-v3", "drawer-open-v3", "drawer-close-v3",
+        "button-press-topdown-v3", "peg-insert-side-v3", "window-open-v3", "window-close-v3")
+HORIZON = 500
+NOISE_STD = 0.3
+SUCCESS_TAIL = 10  # demo steps kept after the first success
+# The demos cover only the 50 MT1 states, and zero-mean noise averages out in BC: with 200 demos BC
+# succeeds on 100% of 8 MT10 tasks; with 10 it is imperfect (push 50%, pick-place 25%).
+DEMOS_PER_TASK = 10
+
+
+@cache
+def _train_tasks(name: str) -> tuple:
+    """The 50 fixed MT1 tasks (object and goal placements) for `name`; built once per process."""
+    import metaworld
+
+    return tuple(metaworld.MT1(name, seed=0).train_tasks)
+
+
+def reset_to(env, tasks: tuple, state_id: int) -> np.ndarray:
+    """Identical-state reset: fixed task `state_id % 50`, no task sampling on reset."""
+    env.get_wrapper_attr("toggle_sample_tasks_on_reset")(False)
+    env.get_wrapper_attr("set_task")(tasks[state_id % len(tasks)])
+    return env.reset()[0]
+
+
+def _make(task: str, seed: int):
+    import gymnasium as gym
+    import metaworld  # noqa: F401 - registers the Meta-World ids
+
+    return gym.make("Meta-World/MT1", env_name=task, seed=seed, disable_env_checker=True)
+
+
+@register_suite("metaworld")
+class MetaWorldSuite(Suite):
+    tasks = TASKS
+    default_tasks = MT10
+    family = "manipulation"
+    eval_rule = ("one 500-step episode per fixed state id (MT1 train task id % 50); "
+                 "success = info['success'] at any step")
+    max_eval_envs = 10
+
+    def check_available(self):
+        try:
+            import metaworld  # noqa: F401
+        except ImportError:
+            raise UserError("suite 'metaworld' needs Meta-World: pip install 'metaworld==3.1.1'") from None
+
+    def spec(self, task):
+        # Observations are positions in metres, quaternions and gripper openings: [-1, 1] is the
+        # identity map, used only without demos (the space's own goal bounds are 0..0).
+        return EnvSpec(task, 39, 4, HORIZON, horizon_steps=4, act_steps=4, score="success",
+                       obs_low=(-1.0,) * 39, obs_high=(1.0,) * 39)
+
+    def budget(self, budget: Budget) -> Budget:
+        # DEMOS_PER_TASK demos under every budget; smoke also evaluates one batch of 10 envs only.
+        budget = replace(budget, demo_episodes=DEMOS_PER_TASK)
+        return replace(budget, eval_episodes=10) if budget.name == "smoke" else budget
+
+    def make_env(self, task, n_envs, seed):
+        self.check_available()
+        seeds = np.random.default_rng(seed).integers(0, 2**31 - 1, n_envs)
+        envs = [_make(task, int(s)) for s in seeds]
+        tasks = _train_tasks(task)
+        return GymChunkVecEnv(envs, self.spec(task), seed, lambda env, s: reset_to(env, tasks, s))
+
+    def demo_provenance(self, task):
+        return {"expert": f"metaworld.policies.ENV_POLICY_MAP[{task!r}]", "action_noise_std": NOISE_STD,
+                "clip": [-1, 1], "horizon": HORIZON, "success_tail": SUCCESS_TAIL,
+                "states": "MT1(seed=0) train task (id % 50), ids from default_rng(seed)"}
+
+    def demos(self, task, n_episodes, seed):
+        self.check_available()
+        from metaworld.policies import ENV_POLICY_MAP
+
+        with preserved_global_rng(), warnings.catch_warnings():
+            warnings.filterwarnings("ignore", message=r"Constant\(s\) may be too high")
+            expert = ENV_POLICY_MAP[task]()
+            env, tasks = _make(task, seed), _train_tasks(task)
+            rng = np.random.default_rng(seed)
+            out = []
+            for state_id in rng.integers(0, 2**31 - 1, n_episodes):
+                obs = reset_to(env, tasks, int(state_id))
+                O, A, R, first = [], [], [], None
+                for t in range(HORIZON):
+                    a = np.clip(expert.get_action(obs) + rng.normal(0.0, NOISE_STD, 4), -1.0, 1.0)
+                    O.append(obs), A.append(a)
+                    obs, r, _, _, info = env.step(a)
+                    R.append(float(r))
+                    if first is None and info["success"]:
+                        first = t
+                    if first is not None and t >= first + SUCCESS_TAIL:
+                        break
+                out.append(Episode(np.array(O), np.array(A), np.array(R), False, first is not None))
+            env.close()
+        return out

@@ -1,0 +1,138 @@
+"""The real simulator suites: identical-state resets, chunk stepping, deterministic demos and one
+end-to-end smoke trial each. Every test builds few envs; the whole file runs in a few minutes."""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+import pytest
+import torch
+
+from bench.config import get_budget
+from bench.registry import SUITES
+from bench.trial import TrialSpec, run_trial
+
+pytestmark = pytest.mark.slow
+
+CASES = {"metaworld": "reach-v3", "robosuite": "Lift", "gym": "hopper"}
+
+
+@pytest.fixture(scope="module", autouse=True)
+def one_thread():
+    """The demo cache is the session's fresh one (conftest): demos and the gym smoke expert are built."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+def _suite(name):
+    suite = SUITES.get(name)()
+    try:
+        suite.check_available()
+    except Exception as exc:  # an optional simulator that is not installed
+        pytest.skip(str(exc))
+    suite.budget(get_budget("smoke"))  # gym: the tiny smoke expert
+    return suite
+
+
+def _random_chunks(env, rng):
+    spec = env.spec
+    return rng.uniform(-1, 1, (env.num_envs, spec.act_steps, spec.act_dim))
+
+
+@pytest.mark.parametrize("name", list(CASES))
+def test_identical_state_resets(name):
+    suite, task = _suite(name), CASES[name]
+    env = suite.make_env(task, 2, seed=1)
+    try:
+        first = env.reset(np.array([7, 7]))
+        assert first.shape == (2, suite.spec(task).obs_dim)
+        assert np.array_equal(first[0], first[1])  # bitwise, although the envs' own seeds differ
+        rng = np.random.default_rng(0)
+        for _ in range(3):
+            env.step_chunk(_random_chunks(env, rng))
+        again = env.reset(np.array([8, 7]))  # after stepping: the same state again; another id differs
+        assert np.array_equal(again[1], first[0])
+        assert not np.array_equal(again[0], first[0])
+    finally:
+        env.close()
+
+
+def _expert_chunk(name, task, env, obs):
+    """The suite's own expert, each action repeated over the chunk (None: no expert to drive)."""
+    if name == "metaworld":
+        from metaworld.policies import ENV_POLICY_MAP
+
+        if not hasattr(env, "_test_expert"):
+            env._test_expert = ENV_POLICY_MAP[task]()
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", message=r"Constant\(s\) may be too high")
+            a = np.stack([np.clip(env._test_expert.get_action(o), -1, 1) for o in obs])
+    elif name == "robosuite":
+        from suites.robosuite import ScriptedExpert
+
+        if not hasattr(env, "_test_expert"):
+            env._test_expert = [ScriptedExpert(task, e.env) for e in env.envs]
+        a = np.stack([x.act(e.raw) for x, e in zip(env._test_expert, env.envs)])
+    else:
+        return None
+    return np.repeat(a[:, None], env.spec.act_steps, axis=1)
+
+
+@pytest.mark.parametrize("name", list(CASES))
+def test_step_chunk_reports_success_and_episode_end(name):
+    suite, task = _suite(name), CASES[name]
+    spec = suite.spec(task)
+    env = suite.make_env(task, 1, seed=2)
+    rng = np.random.default_rng(1)
+    try:
+        obs = env.reset(np.array([3]))
+        succeeded, steps = False, 0
+        for _ in range(spec.max_episode_steps // spec.act_steps + 1):
+            chunk = _expert_chunk(name, task, env, obs)
+            res = env.step_chunk(_random_chunks(env, rng) if chunk is None else chunk)
+            assert res.obs.shape == res.final_obs.shape == (1, spec.obs_dim)
+            assert np.isfinite(res.reward).all() and 1 <= res.steps[0] <= spec.act_steps
+            steps += int(res.steps[0])
+            succeeded |= bool(res.success[0])
+            if res.terminated[0] or res.truncated[0]:
+                assert not (res.terminated[0] and res.truncated[0])
+                assert res.truncated[0] == (steps == spec.max_episode_steps)  # these suites never
+                assert not np.array_equal(res.obs, res.final_obs)  # terminate at the limit: reset
+                break
+            obs = res.obs
+        else:
+            pytest.fail("no episode end within the horizon")
+        if spec.score == "success":
+            assert succeeded, "the scripted expert should succeed from state 3"
+    finally:
+        env.close()
+
+
+@pytest.mark.parametrize("name", list(CASES))
+def test_demos_are_deterministic(name):
+    suite, task = _suite(name), CASES[name]
+    a, b = suite.demos(task, 2, seed=5), suite.demos(task, 2, seed=5)
+    c = suite.demos(task, 1, seed=6)
+    spec = suite.spec(task)
+    assert len(a) == 2
+    for x, y in zip(a, b):
+        assert np.array_equal(x.observations, y.observations) and np.array_equal(x.actions, y.actions)
+        assert np.array_equal(x.rewards, y.rewards) and x.success == y.success
+        assert x.observations.shape == (len(x), spec.obs_dim) and x.actions.shape == (len(x), spec.act_dim)
+        assert np.abs(x.actions).max() <= 1.0 and len(x) <= spec.max_episode_steps
+    assert not np.array_equal(a[0].actions[:5], c[0].actions[:5])
+    assert suite.demo_provenance(task)  # part of the demo cache key
+
+
+@pytest.mark.parametrize("name", list(CASES))
+def test_smoke_trial_end_to_end(name):
+    _suite(name)
+    result = run_trial(TrialSpec(name, CASES[name], "gaussian_ppo", 0, "smoke"))
+    assert result["status"] == "ok", result["error"]
+    records = result["records"]
+    assert len(records) >= 2 and records[-1]["env_steps"] > 0
+    for r in records:
+        assert np.isfinite(r["normalized_score"]) and 0.0 <= r["success_rate"] <= 1.0
