@@ -149,7 +149,7 @@ def evaluate(env: ChunkVecEnv, normalizer: Normalizer, act_fn: Callable[[torch.T
     rets, succ = [], []
     for start in range(0, len(state_ids), env.num_envs):
         ids = state_ids[start:start + env.num_envs]
-        ids = np.concatenate([ids, ids[: env.num_envs - len(ids)]]) if len(ids) < env.num_envs else ids
+        ids = np.resize(ids, env.num_envs)  # a last partial batch is padded by repeating its ids
         b = collect_episodes(env, normalizer, lambda o: (act_fn(o), {}), ids, keep=False)
         k = min(env.num_envs, len(state_ids) - start)
         rets.append(b.returns[:k]), succ.append(b.successes[:k])

@@ -56,3 +56,17 @@ def test_trial_runs_with_policy_options(sets):
     method, ctx = build_method(TrialSpec("toy", "reach", "dppo", 0, "smoke", sets))
     assert ctx.env.reset().shape[1] == ctx.spec.obs_dim
     ctx.env.close()
+
+
+def test_evaluate_pads_a_short_last_batch():
+    from bench.data import Normalizer
+    from bench.rollout import evaluate
+
+    suite = ToySuite()
+    env = suite.make_env("bandit", 10, 0)
+    norm = Normalizer.from_bounds((-1, -1), (1, 1), 2)
+    ids = np.arange(64)
+    rets, succ = evaluate(env, norm, lambda o: torch.zeros(o.shape[0], 1, 2), ids)
+    assert rets.shape == (64,) and succ.shape == (64,)
+    alone, _ = evaluate(suite.make_env("bandit", 4, 0), norm, lambda o: torch.zeros(o.shape[0], 1, 2), ids[60:])
+    np.testing.assert_array_equal(rets[60:], alone)
