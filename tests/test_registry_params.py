@@ -23,7 +23,6 @@ TOY_TASKS = tuple(SUITES.get("toy").tasks)
 # Determinism costs a fresh pretraining per method: run it on the toy task with the longest episodes
 # (multi-step episodes, terminations, truncations and carry-over between iterations); smoke runs all.
 LONGEST_TOY_TASK = max(TOY_TASKS, key=lambda t: SUITES.get("toy")().spec(t).max_episode_steps)
-REAL_SKIP = pytest.mark.skip(reason="real simulator: end-to-end runs live in the suite's own tests")
 
 _smoke_runs: dict[tuple[str, str], dict] = {}
 
@@ -211,11 +210,7 @@ def test_resolve_tasks(suite_name):
         suite.resolve_tasks(" , ")
 
 
-def _toy_only(names):
-    return [n if n == "toy" else pytest.param(n, marks=REAL_SKIP) for n in names]
-
-
-@pytest.mark.parametrize("suite_name", _toy_only(SUITE_NAMES))
+@pytest.mark.parametrize("suite_name", SUITE_NAMES)
 def test_suite_smoke_trial(suite_name):
     suite = SUITES.get(suite_name)()
     method = "gaussian_ppo" if "gaussian_ppo" in METHOD_NAMES else METHOD_NAMES[0]
@@ -224,11 +219,12 @@ def test_suite_smoke_trial(suite_name):
     assert result["status"] == "ok", result["error"]
 
 
-@pytest.mark.parametrize("suite_name", _toy_only(SUITE_NAMES))
+@pytest.mark.parametrize("suite_name", SUITE_NAMES)
 def test_suite_env_contract(suite_name):
-    """Identical state ids give bitwise-identical starts, across env instances and seeds."""
+    """Identical state ids give bitwise-identical starts, across env instances and seeds (every task of
+    the toy suite; the first default task of the others, whose envs take ~1 s each to build)."""
     suite = SUITES.get(suite_name)()
-    for task in suite.tasks:
+    for task in suite.tasks if suite_name == "toy" else suite.default_tasks[:1]:
         spec = suite.spec(task)
         env, other = suite.make_env(task, 4, seed=0), suite.make_env(task, 1, seed=99)
         try:
