@@ -26,6 +26,13 @@ class GroupBatch:
         adv = torch.as_tensor(self.advantages.reshape(-1), dtype=torch.float32)
         return adv[None].expand_as(self.episodes.mask) * self.episodes.mask
 
+    def real_steps(self, *keys: str) -> tuple[torch.Tensor, ...]:
+        """(obs (M, obs_dim), advantages (M,), *extras[key] (M, ...)) over the M real (env step,
+        episode) samples, padding dropped."""
+        m = self.episodes.mask.flatten()
+        return (self.episodes.obs.flatten(0, 1)[m], self.step_advantages.flatten()[m],
+                *(self.episodes.extras[k].flatten(0, 1)[m] for k in keys))
+
     def metrics(self) -> dict[str, float]:
         return {"score_mean": float(self.scores.mean()), "degenerate_groups": float(self.degenerate.sum()),
                 "diversity": self.diversity}

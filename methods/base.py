@@ -119,3 +119,14 @@ class Method:
                 cur.load_state_dict(v)
             else:
                 setattr(self, k, v)
+
+
+class GroupMethod(Method):
+    """A critic-free method that runs group rollouts (bench.groups): its config has n_groups and
+    group_size, and it needs suites with identical-state resets."""
+
+    needs_group_resets: ClassVar[bool] = True
+
+    @staticmethod
+    def n_envs(cfg: Any) -> int:
+        return cfg.n_groups * cfg.group_size

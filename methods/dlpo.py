@@ -34,7 +34,7 @@ from bench.policies.diffusion import SamplerConfig
 from bench.ppo import chain_step_loss, mean_stats, minibatches
 from bench.pretrain import demo_tensors, get_demos
 from bench.registry import register_method
-from methods.base import Method
+from methods.base import GroupMethod
 
 
 @dataclass(frozen=True)
@@ -69,15 +69,9 @@ def batch_advantages(scores: np.ndarray, clip: float, eps: float = 1e-8) -> np.n
 
 
 @register_method("dlpo")
-class DLPO(Method):
+class DLPO(GroupMethod):
     Config = DLPOConfig
     policy = "diffusion"
-    needs_group_resets = True
-
-    @staticmethod
-    def n_envs(cfg):
-        return cfg.n_groups * cfg.group_size
-
     def __init__(self, cfg: DLPOConfig, ctx):
         super().__init__(cfg, ctx)
         self.actor = ctx.policy
@@ -158,11 +152,7 @@ class DLPO(Method):
         nfe_rollout = self.actor.nfe - nfe0
         self.iteration += 1
 
-        m = batch.episodes.mask.flatten()  # real (env step, episode) samples
-        obs = batch.episodes.obs.flatten(0, 1)[m]
-        chain = batch.episodes.extras["chain"].flatten(0, 1)[m]  # (M, S + 1, Ta, Da)
-        old_logp = batch.episodes.extras["logprob"].flatten(0, 1)[m]  # (M, S)
-        adv = batch.step_advantages.flatten()[m]
+        obs, adv, chain, old_logp = batch.real_steps("chain", "logprob")  # chain (M, S + 1, Ta, Da)
         if cfg.penalty_mode == "additive":  # zero-advantage samples carry no reward signal
             keep = adv != 0
             obs, chain, old_logp, adv = obs[keep], chain[keep], old_logp[keep], adv[keep]

@@ -19,7 +19,7 @@ from bench.groups import group_rollout
 from bench.policies.diffusion import SamplerConfig
 from bench.ppo import chain_step_loss, mean_stats, minibatches
 from bench.registry import register_method
-from methods.base import Method
+from methods.base import GroupMethod
 
 
 @dataclass(frozen=True)
@@ -45,15 +45,9 @@ class GRPOConfig:
 
 
 @register_method("grpo")
-class GRPO(Method):
+class GRPO(GroupMethod):
     Config = GRPOConfig
     policy = "diffusion"
-    needs_group_resets = True
-
-    @staticmethod
-    def n_envs(cfg):
-        return cfg.n_groups * cfg.group_size
-
     def __init__(self, cfg, ctx):
         super().__init__(cfg, ctx)
         self.actor = ctx.policy
@@ -85,11 +79,7 @@ class GRPO(Method):
         nfe_rollout = self.actor.nfe - nfe0
         self.iteration += 1
 
-        m = batch.episodes.mask.flatten()  # real (env step, episode) samples
-        obs = batch.episodes.obs.flatten(0, 1)[m]
-        chain = batch.episodes.extras["chain"].flatten(0, 1)[m]  # (M, S + 1, Ta, Da)
-        old_logp = batch.episodes.extras["logprob"].flatten(0, 1)[m]  # (M, S)
-        adv = batch.step_advantages.flatten()[m]
+        obs, adv, chain, old_logp = batch.real_steps("chain", "logprob")  # chain (M, S + 1, Ta, Da)
         keep = adv != 0  # zero-variance groups carry no signal
         obs, chain, old_logp, adv = obs[keep], chain[keep], old_logp[keep], adv[keep]
 

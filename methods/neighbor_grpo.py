@@ -21,7 +21,7 @@ from bench.groups import group_rollout
 from bench.policies.diffusion import SamplerConfig
 from bench.ppo import mean_stats, minibatches
 from bench.registry import register_method
-from methods.base import Method
+from methods.base import GroupMethod
 
 
 @dataclass(frozen=True)
@@ -60,15 +60,9 @@ def candidate_logits(pred, cands, alive, temperature: float, reduce: str):
 
 
 @register_method("neighbor_grpo")
-class NeighborGRPO(Method):
+class NeighborGRPO(GroupMethod):
     Config = NeighborGRPOConfig
     policy = "diffusion"
-    needs_group_resets = True
-
-    @staticmethod
-    def n_envs(cfg):
-        return cfg.n_groups * cfg.group_size
-
     def __init__(self, cfg, ctx):
         super().__init__(cfg, ctx)
         self.actor = ctx.policy
