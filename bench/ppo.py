@@ -47,6 +47,19 @@ def normalize(x: torch.Tensor) -> torch.Tensor:
     return (x - x.mean()) / (x.std() + 1e-8) if x.numel() > 1 else x
 
 
+def optimizer_step(loss, optimizers, counters, clip_params=None, max_grad_norm: float | None = None) -> None:
+    """zero_grad -> backward -> optional grad-norm clip of clip_params -> step each optimizer in
+    order; counts one gradient step."""
+    for opt in optimizers:
+        opt.zero_grad()
+    loss.backward()
+    if max_grad_norm is not None and clip_params is not None:
+        torch.nn.utils.clip_grad_norm_(clip_params, max_grad_norm)
+    for opt in optimizers:
+        opt.step()
+    counters.grad_steps += 1
+
+
 def minibatches(n: int, size: int, epochs: int, generator: torch.Generator):
     """Yield index tensors of `size` (the last one of an epoch may be smaller) over `epochs` random
     permutations of range(n). Breaking out of the loop stops all epochs."""

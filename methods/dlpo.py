@@ -31,7 +31,7 @@ import torch
 
 from bench.groups import group_rollout
 from bench.policies.diffusion import SamplerConfig
-from bench.ppo import chain_step_loss, mean_stats, minibatches
+from bench.ppo import chain_step_loss, mean_stats, minibatches, optimizer_step
 from bench.pretrain import demo_tensors, get_demos
 from bench.registry import register_method
 from methods.base import GroupMethod
@@ -163,12 +163,7 @@ class DLPO(GroupMethod):
             for p in minibatches(len(obs) * S, cfg.batch_size, cfg.update_epochs, self.ctx.generator):
                 e, j = p // S, p % S
                 loss, st = self.loss(obs[e], chain[e, j], chain[e, j + 1], j, old_logp[e, j], adv[e], chain[e, -1])
-                self.opt.zero_grad()
-                loss.backward()
-                if cfg.max_grad_norm is not None:
-                    torch.nn.utils.clip_grad_norm_(self.actor.net.parameters(), cfg.max_grad_norm)
-                self.opt.step()
-                self.ctx.counters.grad_steps += 1
+                optimizer_step(loss, [self.opt], self.ctx.counters, self.actor.net.parameters(), cfg.max_grad_norm)
                 stats.append(st)
         return {**batch.metrics(), **mean_stats(stats), "nfe_rollout": float(nfe_rollout),
                 "nfe_update": float(self.actor.nfe - nfe0 - nfe_rollout)}

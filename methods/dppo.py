@@ -17,7 +17,7 @@ import torch
 from bench.advantage import RunningReturnStd
 from bench.policies.diffusion import SamplerConfig
 from bench.policies.nets import Critic
-from bench.ppo import chain_step_loss, gae_targets, mean_stats, minibatches, normalize, pair_value_loss
+from bench.ppo import chain_step_loss, gae_targets, mean_stats, minibatches, normalize, optimizer_step, pair_value_loss
 from bench.registry import register_method
 from methods.base import Method
 
@@ -123,14 +123,8 @@ class DPPO(Method):
                 pg, st = chain_step_loss(self.actor, self.sampler, obs[e], chain[e, i], chain[e, i + 1],
                                          i + self.n_frozen, old_logp[e, i], a, self.clips[i])
                 loss = pg + cfg.vf_coef * v_loss
-            self.actor_opt.zero_grad(), self.critic_opt.zero_grad()
-            loss.backward()
-            if cfg.max_grad_norm is not None:
-                torch.nn.utils.clip_grad_norm_(self.actor.net.parameters(), cfg.max_grad_norm)
-            if not warmup:
-                self.actor_opt.step()
-            self.critic_opt.step()
-            self.ctx.counters.grad_steps += 1
+            opts = [self.critic_opt] if warmup else [self.actor_opt, self.critic_opt]
+            optimizer_step(loss, opts, self.ctx.counters, self.actor.net.parameters(), cfg.max_grad_norm)
             stats.append({**st, "v_loss": v_loss.item()})
             if cfg.target_kl is not None and st["approx_kl"] > cfg.target_kl:
                 break

@@ -13,7 +13,7 @@ import torch
 
 from bench.advantage import RunningReturnStd
 from bench.policies.nets import Critic
-from bench.ppo import clipped_policy_loss, gae_targets, mean_stats, minibatches, normalize
+from bench.ppo import clipped_policy_loss, gae_targets, mean_stats, minibatches, normalize, optimizer_step
 from bench.registry import register_method
 from methods.base import Method
 
@@ -78,12 +78,8 @@ class GaussianPPO(Method):
             pg, kl, clipfrac = clipped_policy_loss(new_logp, old_logp[i], normalize(adv[i]), cfg.clip)
             v_loss = 0.5 * ((self.critic(obs[i]) - ret[i]) ** 2).mean()
             loss = pg + cfg.vf_coef * v_loss - cfg.ent_coef * self.actor.entropy()
-            self.actor_opt.zero_grad(), self.critic_opt.zero_grad()
-            loss.backward()
-            if cfg.max_grad_norm is not None:
-                torch.nn.utils.clip_grad_norm_(self.actor.parameters(), cfg.max_grad_norm)
-            self.actor_opt.step(), self.critic_opt.step()
-            self.ctx.counters.grad_steps += 1
+            optimizer_step(loss, [self.actor_opt, self.critic_opt], self.ctx.counters, self.actor.parameters(),
+                           cfg.max_grad_norm)
             stats.append({"pg_loss": pg.item(), "v_loss": v_loss.item(), "approx_kl": kl.item(),
                           "clipfrac": clipfrac.item()})
             if cfg.target_kl is not None and kl.item() > cfg.target_kl:

@@ -17,7 +17,7 @@ import torch
 
 from bench.groups import group_rollout
 from bench.policies.diffusion import SamplerConfig
-from bench.ppo import chain_step_loss, mean_stats, minibatches
+from bench.ppo import chain_step_loss, mean_stats, minibatches, optimizer_step
 from bench.registry import register_method
 from methods.base import GroupMethod
 
@@ -95,12 +95,7 @@ class GRPO(GroupMethod):
                 e, j = p // n_train, js.flatten()[p]
                 loss, st = chain_step_loss(self.actor, self.sampler, obs[e], chain[e, j], chain[e, j + 1], j,
                                            old_logp[e, j], adv[e], cfg.clip, ts, self.reference, cfg.beta)
-                self.opt.zero_grad()
-                loss.backward()
-                if cfg.max_grad_norm is not None:
-                    torch.nn.utils.clip_grad_norm_(self.actor.net.parameters(), cfg.max_grad_norm)
-                self.opt.step()
-                self.ctx.counters.grad_steps += 1
+                optimizer_step(loss, [self.opt], self.ctx.counters, self.actor.net.parameters(), cfg.max_grad_norm)
                 stats.append(st)
         return {**batch.metrics(), **mean_stats(stats), "trained_steps": float(n_train),
                 "nfe_rollout": float(nfe_rollout), "nfe_update": float(self.actor.nfe - nfe0 - nfe_rollout)}

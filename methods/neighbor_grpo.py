@@ -19,7 +19,7 @@ import torch
 
 from bench.groups import group_rollout
 from bench.policies.diffusion import SamplerConfig
-from bench.ppo import mean_stats, minibatches
+from bench.ppo import mean_stats, minibatches, optimizer_step
 from bench.registry import register_method
 from methods.base import GroupMethod
 
@@ -130,12 +130,7 @@ class NeighborGRPO(GroupMethod):
                 ratio, a = log_ratio.exp(), adv[it[:, 1]]
                 surr = torch.min(ratio * a, ratio.clamp(1 - cfg.clip, 1 + cfg.clip) * a)
                 loss = -(surr * valid).sum() / valid.sum()
-                self.opt.zero_grad()
-                loss.backward()
-                if cfg.max_grad_norm is not None:
-                    torch.nn.utils.clip_grad_norm_(self.actor.net.parameters(), cfg.max_grad_norm)
-                self.opt.step()
-                self.ctx.counters.grad_steps += 1
+                optimizer_step(loss, [self.opt], self.ctx.counters, self.actor.net.parameters(), cfg.max_grad_norm)
                 with torch.no_grad():
                     kl = (((ratio - 1) - log_ratio) * valid).sum() / valid.sum()
                     cf = (((ratio - 1).abs() > cfg.clip) & valid).sum() / valid.sum()
