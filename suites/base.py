@@ -222,10 +222,6 @@ class Suite(ABC):
         return list(dict.fromkeys(names))
 
 
-def with_chunk(spec: EnvSpec, horizon_steps: int, act_steps: int) -> EnvSpec:
-    return replace(spec, horizon_steps=horizon_steps, act_steps=act_steps)
-
-
 @contextmanager
 def preserved_global_rng():
     """Restore Python's, numpy's and torch's global RNG states afterwards: simulators and expert
