@@ -15,6 +15,7 @@ import pytest
 import torch
 
 from bench import results as res
+from bench.config import get_budget
 from bench.registry import METHODS, SUITES
 from bench.scheduler import build_grid, run_sweep
 from bench.trial import VOLATILE_COLUMNS
@@ -64,6 +65,18 @@ def _checkpoint_with_evals(results: Path, n: int) -> bool:
         except Exception:
             pass
     return False
+
+
+def _in_flight(ckpts: Path, n_evals: int) -> int:
+    """Trials that are mid-training: a checkpoint without the final evaluation (a finished trial's
+    checkpoint may linger until the driver has written its rows, so counting files races)."""
+    n = 0
+    for p in ckpts.glob("*.pt"):
+        try:
+            n += len(torch.load(p, weights_only=False)["records"]) < n_evals
+        except Exception:
+            pass
+    return n
 
 
 KILL_POINTS = {
@@ -151,11 +164,13 @@ def test_lost_ray_node_mid_sweep_gives_identical_results(tmp_path):
         cluster.wait_for_nodes()
         logs: list[str] = []
         killed = threading.Event()
+        smoke = get_budget("smoke")
+        n_evals = smoke.env_steps // smoke.eval_every + 1
 
         def kill_a_node_once_running():
             ckpts = tmp_path / "ray" / ".checkpoints"
             while not killed.is_set():
-                if len(list(ckpts.glob("*.pt"))) >= 2:  # both nodes are inside a trial
+                if _in_flight(ckpts, n_evals) >= 2:  # both nodes are inside a trial
                     cluster.remove_node(workers[0], allow_graceful=False)
                     killed.set()
                 time.sleep(0.05)
