@@ -38,6 +38,8 @@ def _parser() -> argparse.ArgumentParser:
                      help="override a setting: key (every method that has it), method.key, or policy.key")
     run.add_argument("--threads", type=int, default=1, help="torch threads per trial")
     run.add_argument("--gpus-per-trial", type=float, default=0.0)
+    run.add_argument("--device", default="auto",
+                     help="where each trial's networks run: auto (cuda when available), cpu, cuda, cuda:N")
 
     rep = sub.add_parser("report", help="regenerate the leaderboard from results")
     rep.add_argument("--results", default="results")
@@ -118,8 +120,16 @@ def cmd_run(args) -> int:
         raise UserError(f"--threads must be a positive integer, got {args.threads}")
     if args.gpus_per_trial < 0:
         raise UserError("--gpus-per-trial must be >= 0")
+    if args.device not in ("auto", "cpu") and args.scheduler == "ray" and args.ray_address:
+        if not args.device.startswith("cuda"):  # a remote cluster's GPUs cannot be checked from here
+            raise UserError(f"unknown device {args.device!r}; accepted: auto, cpu, cuda, cuda:N")
+    else:
+        from bench.trial import resolve_device
+
+        resolve_device(args.device)
     suite.check_available()
-    grid = build_grid(args.suite, tasks, methods, seeds, args.budget, parse_sets(args.sets), args.threads)
+    grid = build_grid(args.suite, tasks, methods, seeds, args.budget, parse_sets(args.sets), args.threads,
+                      args.device)
     if args.gpus_per_trial > 0 and (args.scheduler == "serial" or not args.ray_address):  # this machine's GPUs
         import torch
 

@@ -89,11 +89,15 @@ def get_demos(suite, task: str, n_episodes: int):
 
 
 def pretrain(suite, task: str, spec, family: str, settings: PolicySettings, steps: int, n_demos: int,
-             seed: int) -> tuple[torch.nn.Module, Normalizer, dict]:
-    """BC-pretrained policy (EMA weights) and its normalizer; loaded from cache when present."""
+             seed: int, device: str = "cpu") -> tuple[torch.nn.Module, Normalizer, dict]:
+    """BC-pretrained policy (EMA weights) and its normalizer; loaded from cache when present. The
+    policy's network is fitted on `device`; what is cached and returned lives on the CPU (a GPU-fitted
+    policy is cached under its own key: its weights differ from the CPU fit's in the last bits)."""
     episodes, demo_key = get_demos(suite, task, n_demos)
     key_obj = {"suite": suite.name, "task": task, "demos": demo_key, "family": family, "steps": steps,
                "seed": seed, "spec": asdict(spec), "settings": asdict(settings)}
+    if device != "cpu":
+        key_obj["device"] = torch.device(device).type
     key = stable_hash(key_obj)
     path = cache_dir() / "policies" / suite.name / task / f"{family}-{key}.pt"
     with torch.random.fork_rng():  # initial weights depend on the pretraining seed only, never on the caller
@@ -101,11 +105,14 @@ def pretrain(suite, task: str, spec, family: str, settings: PolicySettings, step
         policy = build_policy(family, settings, spec)
     normalizer = Normalizer.from_episodes(episodes).tile(spec.cond_steps)
     if path.exists():
-        blob = torch.load(path, weights_only=False)
+        blob = torch.load(path, weights_only=False, map_location="cpu")
         policy.load_state_dict(blob["policy"])
         normalizer.load_state_dict(blob["normalizer"])
         return policy, normalizer, blob["info"]
+    policy.to_device(device)
     info = _fit(policy, normalizer, episodes, spec, settings.pretrain, steps, seed)
+    policy.to_device("cpu")
+    info["device"] = torch.device(device).type
     info.update(cache_key=key, demo_key=demo_key, demo_quality=demo_quality(episodes))
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(f".tmp{os.getpid()}")

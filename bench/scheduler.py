@@ -29,10 +29,10 @@ def git_revision() -> str:
 
 
 def build_grid(suite: str, tasks: list[str], methods: list[str], seeds: int, budget: str,
-               overrides: dict[str, str], threads: int = 1) -> list[TrialSpec]:
+               overrides: dict[str, str], threads: int = 1, device: str = "cpu") -> list[TrialSpec]:
     if seeds < 1:
         raise UserError(f"--seeds must be a positive integer, got {seeds}")
-    grid = [TrialSpec(suite, t, m, s, budget, tuple(sorted(overrides.items())), threads)
+    grid = [TrialSpec(suite, t, m, s, budget, tuple(sorted(overrides.items())), threads, device)
             for t in tasks for m in methods for s in range(seeds)]
     for spec in grid:
         validate_spec(spec)

@@ -40,7 +40,7 @@ class TrialSpec:
     budget: str
     overrides: tuple[tuple[str, str], ...] = ()  # raw --set items (k, method.k, policy.k), sorted
     threads: int = 1
-    device: str = "cpu"
+    device: str = "cpu"  # cpu | cuda | cuda:N | auto (cuda when available); see resolve_device
     checkpoint_dir: str = ""  # where the trial checkpoints at every evaluation ("" = never)
 
     @property
@@ -94,11 +94,39 @@ def versions() -> dict[str, str]:
     return out
 
 
+def resolve_device(name: str) -> str:
+    """'auto' -> 'cuda' when torch sees a GPU, else 'cpu'. Anything else must be a device torch can
+    use here (UserError otherwise)."""
+    if name == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    try:
+        dev = torch.device(name)
+    except (RuntimeError, ValueError):
+        raise UserError(f"unknown device {name!r}; accepted: auto, cpu, cuda, cuda:N") from None
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise UserError(f"device {name!r} requested but torch sees no CUDA GPU here; use --device cpu or auto")
+    if dev.type not in ("cpu", "cuda"):
+        raise UserError(f"unsupported device {name!r}; accepted: auto, cpu, cuda, cuda:N")
+    return name
+
+
+def move_nets(method, device: str) -> None:
+    """Put every network of a method on `device`: policies move only their networks (see
+    DiffusionPolicy.to_device), critics and frozen copies move whole. Optimizers keep working:
+    .to() swaps parameter data in place."""
+    for v in vars(method).values():
+        if hasattr(v, "to_device"):
+            v.to_device(device)
+        elif isinstance(v, torch.nn.Module):
+            v.to(device)
+
+
 def run_trial(spec: TrialSpec, git_rev: str = "") -> dict[str, Any]:
     """Run a trial; never raises. -> {"spec", "status", "records", "meta", "error"}."""
     t0 = time.perf_counter()
     meta = {"versions": versions(), "git_rev": git_rev, "hardware": f"{platform.machine()} {spec.threads} thread(s)"}
     try:
+        meta["device"] = resolve_device(spec.device)
         records, more, resumed = _run(spec, t0)
         meta.update(more)
         return {"spec": spec, "status": "ok", "records": records, "meta": meta, "error": "", "resumed_at": resumed}
@@ -126,6 +154,7 @@ def config_hash(spec: TrialSpec) -> str:
 
 def _build(spec: TrialSpec):
     torch.set_num_threads(spec.threads)
+    device = resolve_device(spec.device)
     suite, method_cls, budget, cfg, settings = trial_config(spec)
     raw_spec = settings.chunk.apply(suite.spec(spec.task))
     env_spec = stacked_spec(raw_spec)  # what the policy sees
@@ -139,7 +168,7 @@ def _build(spec: TrialSpec):
     else:
         policy, normalizer, pre_info = pretrain(
             suite, spec.task, env_spec, method_cls.policy, settings, budget.pretrain_steps,
-            budget.demo_episodes, derive_seed(spec.suite, spec.task, spec.seed, "pretrain"))
+            budget.demo_episodes, derive_seed(spec.suite, spec.task, spec.seed, "pretrain"), device)
     counters = Counters()
     env = suite.make_env(spec.task, method_cls.n_envs(cfg), derive_seed(spec.suite, spec.task, spec.seed, "env"))
     env = _wrap(env, raw_spec)
@@ -147,7 +176,9 @@ def _build(spec: TrialSpec):
                        derive_seed(spec.suite, spec.task, spec.seed, "groups"), not from_scratch,
                        env_seed=derive_seed(spec.suite, spec.task, spec.seed, "env"))
     ctx.raw_spec = raw_spec
+    policy.to_device(device)  # before the method copies it (frozen copies land on the device too)
     method = method_cls(cfg, ctx)
+    move_nets(method, device)  # critics and anything else the method built
     return method, ctx, cfg, settings, pre_info
 
 
@@ -253,7 +284,7 @@ def load_checkpoint(path: Path, method, ctx) -> dict | None:
     if not path.exists():
         return None
     try:
-        state = torch.load(path, weights_only=False)
+        state = torch.load(path, weights_only=False, map_location="cpu")
     except Exception:  # a checkpoint torn by a crash is ignored: the trial restarts from scratch
         return None
     method.load_state_dict(state["method"])

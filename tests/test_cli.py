@@ -123,6 +123,8 @@ CATALOG = {
     "zero-workers": (_with(workers="0"), ["--workers must be a positive integer"]),
     "zero-threads": (_with(threads="0"), ["--threads must be a positive integer"]),
     "negative-gpus": (_with(gpus_per_trial="-1"), ["--gpus-per-trial must be >= 0"]),
+    "unknown-device": (_with(device="tpu"), ["unknown device 'tpu'", "auto, cpu, cuda, cuda:N"]),
+    "unsupported-device": (_with(device="mps"), ["unsupported device 'mps'", "auto, cpu, cuda, cuda:N"]),
     "unknown-scheduler": (_with(scheduler="slurm"), ["invalid choice", "'slurm'"]),
     "missing-suite": (_with(suite=None), ["--suite"]),
     "unknown-flag": (_with() + ["--bogus"], ["unrecognized arguments: --bogus"]),
@@ -181,6 +183,13 @@ def test_gpu_requested_without_cuda(scheduler, capfd, tmp_path):
     rc, _, err = cli(capfd, "run", *_with(scheduler=scheduler), "--gpus-per-trial", "1", "--results", res)
     assert_user_error(rc, err, "--gpus-per-trial", "CUDA")
     assert time.monotonic() - t0 < 30
+    assert not list(tmp_path.rglob("*.parquet"))
+
+
+@NO_CUDA
+def test_cuda_device_without_cuda(capfd, tmp_path):
+    rc, _, err = cli(capfd, "run", *_with(device="cuda"), "--results", tmp_path / "res")
+    assert_user_error(rc, err, "device 'cuda'", "no CUDA GPU", "--device cpu")
     assert not list(tmp_path.rglob("*.parquet"))
 
 

@@ -68,6 +68,7 @@ def test_smoke_trial(method, task):
     assert recs[-1]["metrics"], "train_iteration returned no metrics"
     spec = TrialSpec("toy", task, method, 0, "smoke")
     assert result["meta"]["config_hash"] == config_hash(spec)
+    assert result["meta"]["device"] == "cpu"  # the device a trial's networks ran on is recorded
 
 
 @pytest.mark.parametrize("task", [LONGEST_TOY_TASK])

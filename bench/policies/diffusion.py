@@ -18,7 +18,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from bench.policies.nets import DenoiserMLP, DenoiserUNet1D
+from bench.policies.nets import DenoiserMLP, DenoiserUNet1D, run_on_device
 
 Kind = Literal["ddpm", "ddim", "sde", "ode"]
 
@@ -135,7 +135,12 @@ class DiffusionPolicy(nn.Module):
 
     def eps(self, x, t, obs, net: nn.Module | None = None) -> torch.Tensor:
         self.nfe += x.shape[0]
-        return (net or self.net)(x, t, obs)
+        return run_on_device(net or self.net, x, t, obs)
+
+    def to_device(self, device: str | torch.device) -> DiffusionPolicy:
+        """Move the denoiser (the cost) to `device`; schedule buffers and sampling math stay on the CPU."""
+        self.net.to(device)
+        return self
 
     def step_dist(self, x, t, t_prev, obs, sc: SamplerConfig, stochastic: torch.Tensor | bool = True,
                   net: nn.Module | None = None):

@@ -8,7 +8,7 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from bench.policies.nets import mlp
+from bench.policies.nets import mlp, run_on_device
 
 
 @dataclass(frozen=True)
@@ -38,7 +38,12 @@ class GaussianPolicy(nn.Module):
     def mean(self, obs: torch.Tensor) -> torch.Tensor:
         """obs (B, obs_dim) -> mean chunk (B, Ta, Da) in [-1, 1]."""
         self.nfe += obs.shape[0]
-        return torch.tanh(self.net(obs)).view(-1, *self.shape)
+        return torch.tanh(run_on_device(self.net, obs)).view(-1, *self.shape)
+
+    def to_device(self, device: str | torch.device) -> GaussianPolicy:
+        """Move the mean network to `device`; the std parameter and sampling math stay on the CPU."""
+        self.net.to(device)
+        return self
 
     def std(self) -> torch.Tensor:
         return self.log_std.exp().clamp(self.cfg.std_min, self.cfg.std_max)

@@ -24,6 +24,16 @@ def mlp(in_dim: int, dims: tuple[int, ...], out_dim: int, activation: str = "mis
     return nn.Sequential(*layers)
 
 
+def run_on_device(net: nn.Module, *args: torch.Tensor) -> torch.Tensor:
+    """net(*args) on the device that holds net's parameters; the output comes back to the device of
+    args[0] (autograd flows through both copies). Networks may live on a GPU while rollout buffers,
+    random draws and per-sample math stay on the CPU; on one device this is a plain call."""
+    dev, home = next(net.parameters()).device, args[0].device
+    if dev == home:
+        return net(*args)
+    return net(*(a.to(dev) for a in args)).to(home)
+
+
 class Residual(nn.Module):
     def __init__(self, inner: nn.Module):
         super().__init__()
@@ -70,8 +80,8 @@ class Critic(nn.Module):
         self.net = mlp(obs_dim, dims, 1, activation)
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        """obs (B, obs_dim) -> V (B,)."""
-        return self.net(obs).squeeze(-1)
+        """obs (B, obs_dim) -> V (B,), on obs's device whichever device holds the critic."""
+        return run_on_device(self.net, obs).squeeze(-1)
 
 
 class _FiLMBlock(nn.Module):
