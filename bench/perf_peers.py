@@ -64,7 +64,7 @@ def dppo_reference_iteration(log=print) -> dict[str, Any]:
     return r
 
 
-def scaleout(suite: str = "robosuite", task: str = "lift", trials: int = 4, log=print) -> dict[str, Any]:
+def scaleout(suite: str = "robosuite", task: str = "Lift", trials: int = 4, log=print) -> dict[str, Any]:
     """Trials per hour for the same smoke sweep with 1 and 2 Ray workers (caches warmed first)."""
     from bench.scheduler import build_grid, run_sweep
 

@@ -10,7 +10,7 @@ import copy
 import math
 import os
 from dataclasses import asdict, dataclass, fields, replace
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 import torch
@@ -54,6 +54,18 @@ class PolicySettings:
     pretrain: PretrainConfig = PretrainConfig()
     chunk: ChunkConfig = ChunkConfig()
 
+    # settings added after results were first published: left out of hashes (and metadata) while at
+    # their defaults, so existing cache keys, config hashes and reference tables stay valid
+    LATER_DEFAULTS: ClassVar[dict[tuple[str, str], Any]] = {("diffusion", "precision"): "fp32"}
+
+    def as_key(self) -> dict[str, Any]:
+        """asdict() for hashing and metadata: later-added settings appear only when not at their default."""
+        d = asdict(self)
+        for (part, name), default in self.LATER_DEFAULTS.items():
+            if d[part][name] == default:
+                del d[part][name]
+        return d
+
     def with_overrides(self, overrides: dict[str, Any]) -> PolicySettings:
         parts = {}
         for f in fields(self):
@@ -95,7 +107,7 @@ def pretrain(suite, task: str, spec, family: str, settings: PolicySettings, step
     policy is cached under its own key: its weights differ from the CPU fit's in the last bits)."""
     episodes, demo_key = get_demos(suite, task, n_demos)
     key_obj = {"suite": suite.name, "task": task, "demos": demo_key, "family": family, "steps": steps,
-               "seed": seed, "spec": asdict(spec), "settings": asdict(settings)}
+               "seed": seed, "spec": asdict(spec), "settings": settings.as_key()}
     if device != "cpu":
         key_obj["device"] = torch.device(device).type
     key = stable_hash(key_obj)

@@ -88,7 +88,8 @@ class StepCollector:
             trunc.append(res.truncated)
             fin.append(self._norm(res.final_obs))
             extras_l.append(extras)
-            self.obs = self._norm(res.obs)
+            # final_obs equals obs unless an episode ended and was reset: then normalize only once
+            self.obs = fin[-1] if np.array_equal(res.obs, res.final_obs) else self._norm(res.obs)
         self.counters.episodes += len(returns)
         return StepBatch(
             torch.stack(obs_l), torch.as_tensor(np.stack(rew), dtype=torch.float32),

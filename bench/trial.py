@@ -148,7 +148,7 @@ def trial_config(spec: TrialSpec):
 
 def config_hash(spec: TrialSpec) -> str:
     suite, _, budget, cfg, settings = trial_config(spec)
-    return stable_hash({"method": asdict(cfg), "policy": asdict(settings), "budget": asdict(budget),
+    return stable_hash({"method": asdict(cfg), "policy": settings.as_key(), "budget": asdict(budget),
                         "spec": asdict(settings.chunk.apply(suite.spec(spec.task)))})
 
 
@@ -256,7 +256,7 @@ def _run(spec: TrialSpec, t0: float):
             if ckpt:
                 save_checkpoint(ckpt, method, ctx, records, next_eval, iteration, nfe_eval, time.perf_counter() - t0)
     env.close(), eval_env.close()
-    meta = {"config_hash": chash, "config": asdict(cfg), "policy_settings": asdict(settings),
+    meta = {"config_hash": chash, "config": asdict(cfg), "policy_settings": settings.as_key(),
             "pretrain": pre_info, "eval_rule": suite.eval_rule, "budget_spec": asdict(budget)}
     return records, meta, (None if saved is None else saved["counters"]["env_steps"])
 

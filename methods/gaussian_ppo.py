@@ -56,8 +56,10 @@ class GaussianPPO(Method):
         self.actor = ctx.policy
         self.actor.set_std_range(cfg.std_init, cfg.std_min, cfg.std_max)
         self.critic = Critic(ctx.spec.obs_dim, cfg.critic_dims)
-        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=cfg.actor_lr)
-        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.critic_lr)
+        # one Adam, two parameter groups: the same update as two optimizers, one call per step
+        self.actor_params = list(self.actor.parameters())
+        self.opt = torch.optim.Adam([{"params": self.actor_params, "lr": cfg.actor_lr},
+                                     {"params": self.critic.parameters(), "lr": cfg.critic_lr}])
         self.collector = ctx.step_collector()
         self.scaler = RunningReturnStd(cfg.n_envs, cfg.gamma) if cfg.reward_scaling else None
 
@@ -77,9 +79,10 @@ class GaussianPPO(Method):
             new_logp = self.actor.logprob(self.actor.mean(obs[i]), actions[i])
             pg, kl, clipfrac = clipped_policy_loss(new_logp, old_logp[i], normalize(adv[i]), cfg.clip)
             v_loss = 0.5 * ((self.critic(obs[i]) - ret[i]) ** 2).mean()
-            loss = pg + cfg.vf_coef * v_loss - cfg.ent_coef * self.actor.entropy()
-            optimizer_step(loss, [self.actor_opt, self.critic_opt], self.ctx.counters, self.actor.parameters(),
-                           cfg.max_grad_norm)
+            loss = pg + cfg.vf_coef * v_loss
+            if cfg.ent_coef:
+                loss = loss - cfg.ent_coef * self.actor.entropy()
+            optimizer_step(loss, [self.opt], self.ctx.counters, self.actor_params, cfg.max_grad_norm)
             stats.append({"pg_loss": pg.item(), "v_loss": v_loss.item(), "approx_kl": kl.item(),
                           "clipfrac": clipfrac.item()})
             if cfg.target_kl is not None and kl.item() > cfg.target_kl:

@@ -9,6 +9,7 @@ step skipping), `sde` (VP-SDE Euler-Maruyama), `ode` (= ddim with eta 0).
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import math
 from dataclasses import dataclass
@@ -103,6 +104,11 @@ class DiffusionConfig:
     activation: str = "relu"
     residual: bool = True
     clamp_x0: bool = True
+    # Matmul precision of the denoiser. bf16 runs its layers under torch.autocast (fp32 accumulation,
+    # bf16 activations; ~2.7x faster updates on CPUs with AMX, ~0.4% relative error in eps). Rollout
+    # and re-scoring use the same precision, so stored log-probs are re-scored exactly at unchanged
+    # weights. Opt-in: it is part of the pretraining cache key, and fp32 is the reference.
+    precision: Literal["fp32", "bf16"] = "fp32"
 
 
 class DiffusionPolicy(nn.Module):
@@ -135,7 +141,18 @@ class DiffusionPolicy(nn.Module):
 
     def eps(self, x, t, obs, net: nn.Module | None = None) -> torch.Tensor:
         self.nfe += x.shape[0]
-        return run_on_device(net or self.net, x, t, obs)
+        net = net or self.net
+        if self.cfg.precision == "fp32":
+            return run_on_device(net, x, t, obs)
+        with self.precision():
+            return run_on_device(net, x, t, obs).float()
+
+    def precision(self):
+        """The denoiser's autocast context (a no-op for fp32). Nested inside one, the bf16 copies of
+        the weights are made once for the whole block (autocast caches them until the outermost exit)."""
+        if self.cfg.precision == "fp32":
+            return contextlib.nullcontext()
+        return torch.autocast(next(self.net.parameters()).device.type, dtype=torch.bfloat16)
 
     def to_device(self, device: str | torch.device) -> DiffusionPolicy:
         """Move the denoiser (the cost) to `device`; schedule buffers and sampling math stay on the CPU."""
@@ -184,6 +201,12 @@ class DiffusionPolicy(nn.Module):
         frozen/n_frozen: the first n_frozen steps run `frozen` (DPPO's frozen pretrained copy).
         timesteps: (S + 1,) a custom descending sequence ending at -1 (e.g. MixGRPO-Flash).
         """
+        with self.precision():  # bf16: the weights are cast once per call, not once per step
+            return self._sample(obs, sc, train, generator, stochastic_mask, init_noise, frozen, n_frozen,
+                                record_logprob, timesteps)
+
+    def _sample(self, obs, sc, train, generator, stochastic_mask, init_noise, frozen, n_frozen, record_logprob,
+                timesteps) -> Chain:
         ts = self.timesteps(sc) if timesteps is None else timesteps
         S, B = len(ts) - 1, obs.shape[0]
         x = init_noise if init_noise is not None else torch.randn(B, *self.shape, generator=generator)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import math
 
 import torch
@@ -24,10 +25,17 @@ def mlp(in_dim: int, dims: tuple[int, ...], out_dim: int, activation: str = "mis
     return nn.Sequential(*layers)
 
 
+@functools.cache
+def _cuda_present() -> bool:
+    return torch.cuda.is_available()
+
+
 def run_on_device(net: nn.Module, *args: torch.Tensor) -> torch.Tensor:
     """net(*args) on the device that holds net's parameters; the output comes back to the device of
     args[0] (autograd flows through both copies). Networks may live on a GPU while rollout buffers,
     random draws and per-sample math stay on the CPU; on one device this is a plain call."""
+    if not _cuda_present():  # the common CPU-only case: skip the device lookup (it walks the modules)
+        return net(*args)
     dev, home = next(net.parameters()).device, args[0].device
     if dev == home:
         return net(*args)
