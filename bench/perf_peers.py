@@ -54,14 +54,20 @@ def sb3_vs_gaussian_ppo(rollouts: int = 2, log=print) -> dict[str, Any]:
 
 
 def dppo_reference_iteration(log=print) -> dict[str, Any]:
-    r = method_throughput(TrialSpec("gym", "hopper", "dppo", 0, "smoke", DPPO_REFERENCE), iterations=1, warmup=0)
-    s = r["split_s"]
-    log(f"DPPO, reference Hopper config: {r['wall_s']:.1f} s per iteration of {r['env_steps']:,} env steps "
-        f"({r['env_steps_per_s']:,.0f}/s): env {s['env']:.1f} s, sampling {s['sample']:.1f} s, "
-        f"value pass {s['value']:.1f} s, update {s['update']:.1f} s; NFE/env step {r['nfe_per_env_step']:.1f}; "
-        f"peak {r['peak_rss_mb']:.0f} MB (reference code on this machine: ~67 s = env 7, sampling 10, "
-        "old-logprob/value 2.8, update 47)")
-    return r
+    """One DPPO iteration at the reference config, fp32 (the reference's precision) and with the opt-in
+    bf16 denoiser (policy.precision=bf16), measured one after the other in this process."""
+    out = {}
+    for precision in ("fp32", "bf16"):
+        over = DPPO_REFERENCE + ((("policy.precision", "bf16"),) if precision == "bf16" else ())
+        r = method_throughput(TrialSpec("gym", "hopper", "dppo", 0, "smoke", over), iterations=1, warmup=0)
+        s = r["split_s"]
+        log(f"DPPO, reference Hopper config, {precision}: {r['wall_s']:.1f} s per iteration of {r['env_steps']:,} "
+            f"env steps ({r['env_steps_per_s']:,.0f}/s): env {s['env']:.1f} s, sampling {s['sample']:.1f} s, "
+            f"value pass {s['value']:.1f} s, update {s['update']:.1f} s; NFE/env step {r['nfe_per_env_step']:.1f}")
+        out[precision] = r
+    log("  (the reference's own code, driven outside this repository on this machine, 1 thread: 73.2 s per "
+        "iteration = env 6.8, sampling 13.0, old-logprob/value 5.2, update 48.0)")
+    return out
 
 
 def scaleout(suite: str = "robosuite", task: str = "Lift", trials: int = 4, log=print) -> dict[str, Any]:

@@ -227,3 +227,21 @@ def test_demos(capfd):
     assert out.startswith("toy/bandit: ") and f"{BUDGETS['smoke'].demo_episodes} episodes" in out
     rc, _, err = cli(capfd, "demos", "--suite", "toy", "--tasks", "bandot")
     assert_user_error(rc, err, "Did you mean 'bandit'?")
+
+
+def test_perf_command_writes_its_table(capfd, tmp_path):
+    """`bench perf` (a benchmark, so no speed is asserted): the ceiling, each method's throughput as a
+    fraction of it, the phase split and NFE are printed and written to JSON."""
+    out = tmp_path / "perf.json"
+    rc, stdout, err = cli(capfd, "perf", "--suite", "toy", "--tasks", "bandit", "--methods", "gaussian_ppo,dppo",
+                          "--budget", "smoke", "--iterations", "1", "--report-trials", "0", "--json", out)
+    assert rc == 0, err
+    data = json.loads(out.read_text())
+    assert data["ceilings"]["bandit"]["env_steps_per_s"] > 0
+    rows = {r["method"]: r for r in data["methods"]}
+    assert set(rows) == {"gaussian_ppo", "dppo"} and all("error" not in r for r in rows.values())
+    for r in rows.values():
+        assert 0 < r["fraction_of_ceiling"] and r["env_steps"] > 0 and r["peak_rss_mb"] > 0
+        assert set(r["split_s"]) == {"env", "sample", "value", "update"}
+    assert rows["dppo"]["nfe_per_env_step"] > rows["gaussian_ppo"]["nfe_per_env_step"] > 0
+    assert "raw env ceiling" in stdout and "of ceiling" in stdout

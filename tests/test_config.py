@@ -262,3 +262,17 @@ def test_config_hash_tracks_effective_config():
     assert config_hash(base) == config_hash(TrialSpec("toy", "reach", "gaussian_ppo", 1, "smoke"))
     assert config_hash(base) != config_hash(TrialSpec("toy", "reach", "gaussian_ppo", 0, "quick"))
     assert "toy" in SUITES.names()
+
+
+def test_later_added_settings_at_default_leave_hashes_unchanged():
+    """policy.precision was added after results were published: at its default it is not hashed (cache
+    keys and config hashes of existing results stay valid); set to bf16 it is."""
+    from bench.trial import TrialSpec, config_hash
+
+    base = TrialSpec("toy", "reach", "dppo", 0, "smoke")
+    assert "precision" not in PolicySettings().as_key()["diffusion"]
+    assert config_hash(base) == config_hash(TrialSpec("toy", "reach", "dppo", 0, "smoke",
+                                                      (("policy.precision", "fp32"),)))
+    bf16 = TrialSpec("toy", "reach", "dppo", 0, "smoke", (("policy.precision", "bf16"),))
+    assert config_hash(bf16) != config_hash(base)
+    assert PolicySettings().with_overrides({"precision": "bf16"}).as_key()["diffusion"]["precision"] == "bf16"

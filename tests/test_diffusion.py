@@ -141,3 +141,22 @@ def test_bc_loss_is_denoising_mse():
     ab = pol.alphas_cumprod[k].view(-1, 1, 1)
     expect = ((pol.net(ab.sqrt() * a0 + (1 - ab).sqrt() * noise, k, obs) - noise) ** 2).mean()
     torch.testing.assert_close(loss, expect)
+
+
+def test_bf16_precision_rescoring_matches_rollout_and_stays_close_to_fp32():
+    """policy.precision=bf16: re-scoring a stored chain at unchanged weights reproduces the rollout's
+    log-probs (ratio 1 within 1e-5, as in fp32), and bf16 noise predictions stay within 2% of fp32's."""
+    pol = _policy()
+    bf = DiffusionPolicy(DiffusionConfig(denoising_steps=K, denoiser_dims=(32, 32), precision="bf16"), 5, 2, 4, 3)
+    bf.load_state_dict(pol.state_dict())
+    sc, obs = SamplerConfig("ddpm"), torch.randn(16, 5)
+    out = bf.sample(obs, sc, generator=torch.Generator().manual_seed(2))
+    j = torch.arange(K - 1).repeat(16)
+    b = torch.arange(16).repeat_interleave(K - 1)
+    new, _, _ = bf.step_logprob(obs[b], out.chain[b, j], out.chain[b, j + 1], j, sc)
+    ratio = torch.exp(new - out.logprob[b, j])
+    torch.testing.assert_close(ratio, torch.ones_like(ratio), rtol=0, atol=1e-5)
+    x, t = out.chain[b, j], torch.arange(K - 1).flip(0).repeat(16)
+    e32, e16 = pol.eps(x, t, obs[b]), bf.eps(x, t, obs[b])
+    assert e16.dtype == torch.float32
+    assert 0 < (e16 - e32).abs().mean() < 0.02 * e32.abs().mean()
