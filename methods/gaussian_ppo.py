@@ -59,7 +59,7 @@ class GaussianPPO(Method):
         # one Adam, two parameter groups: the same update as two optimizers, one call per step
         self.actor_params = list(self.actor.parameters())
         self.opt = torch.optim.Adam([{"params": self.actor_params, "lr": cfg.actor_lr},
-                                     {"params": self.critic.parameters(), "lr": cfg.critic_lr}])
+                                     {"params": self.critic.parameters(), "lr": cfg.critic_lr}], foreach=True)
         self.collector = ctx.step_collector()
         self.scaler = RunningReturnStd(cfg.n_envs, cfg.gamma) if cfg.reward_scaling else None
 

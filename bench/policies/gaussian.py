@@ -48,9 +48,9 @@ class GaussianPolicy(nn.Module):
     def std(self) -> torch.Tensor:
         return self.log_std.exp().clamp(self.cfg.std_min, self.cfg.std_max)
 
-    def logprob(self, mean: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+    def logprob(self, mean: torch.Tensor, actions: torch.Tensor, std: torch.Tensor | None = None) -> torch.Tensor:
         """Mean over executed (act_steps x Da) elements of clamped per-element log-probs: (B,)."""
-        std = self.std()
+        std = self.std() if std is None else std
         lp = -((actions - mean) ** 2) / (2 * std**2) - torch.log(std) - 0.5 * math.log(2 * math.pi)
         return lp.clamp(*self.cfg.logprob_clip)[:, : self.act_steps].mean(dim=(1, 2))
 
@@ -62,8 +62,9 @@ class GaussianPolicy(nn.Module):
         mean = self.mean(obs)
         if deterministic:
             return mean, torch.zeros(obs.shape[0])
-        a = mean + self.std() * torch.randn(mean.shape, generator=generator)
-        return a, self.logprob(mean, a)
+        std = self.std()
+        a = mean + std * torch.randn(mean.shape, generator=generator)
+        return a, self.logprob(mean, a, std)
 
     def bc_loss(self, obs, a0, generator=None) -> torch.Tensor:
         return ((self.mean(obs) - a0) ** 2).mean()

@@ -22,7 +22,28 @@ def mlp(in_dim: int, dims: tuple[int, ...], out_dim: int, activation: str = "mis
         layers.append(Residual(block) if residual and i > 0 and d == prev else block)
         prev = d
     layers.append(nn.Linear(prev, out_dim))
-    return nn.Sequential(*layers)
+    return MLP(*layers)
+
+
+_FUNCTIONAL = {nn.ReLU: torch.relu, nn.Mish: nn.functional.mish, nn.Tanh: torch.tanh,
+               nn.GELU: nn.functional.gelu}
+
+
+class MLP(nn.Sequential):
+    """The Sequential that mlp() builds (same modules, same state_dict keys), with a forward that
+    calls the same kernels directly: with small batches (rollouts, SB3-sized minibatches) the
+    per-module call overhead costs as much as the arithmetic."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        for layer in self:
+            if isinstance(layer, nn.Linear):
+                x = nn.functional.linear(x, layer.weight, layer.bias)
+                continue
+            block = layer.inner if isinstance(layer, Residual) else layer
+            lin, act = block[0], block[1]
+            h = _FUNCTIONAL[type(act)](nn.functional.linear(x, lin.weight, lin.bias))
+            x = x + h if block is not layer else h
+        return x
 
 
 @functools.cache
