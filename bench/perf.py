@@ -21,26 +21,33 @@ from bench import timing
 from bench.trial import TrialSpec, build_method
 
 
-def env_ceiling(suite, task: str, n_envs: int, seconds: float = 2.0, seed: int = 0) -> float:
-    """Env steps/s of `n_envs` envs stepping uniformly random action chunks (in-process)."""
+def env_ceiling(suite, task: str, n_envs: int, seconds: float = 2.0, seed: int = 0, windows: int = 3) -> float:
+    """Env steps/s of `n_envs` envs stepping uniformly random action chunks (in-process): the best of
+    `windows` windows of `seconds` each (a ceiling; single windows vary by ~20% on a busy machine)."""
     spec = suite.spec(task)
     env = suite.make_env(task, n_envs, seed)
     rng = np.random.default_rng(seed)
     env.reset()
-    steps, t0 = 0, time.perf_counter()
-    while time.perf_counter() - t0 < seconds:
-        res = env.step_chunk(rng.uniform(-1, 1, size=(n_envs, spec.act_steps, spec.act_dim)))
-        steps += int(res.steps.sum())
-    rate = steps / (time.perf_counter() - t0)
+    rates = []
+    for _ in range(windows):
+        steps, t0 = 0, time.perf_counter()
+        while time.perf_counter() - t0 < seconds:
+            res = env.step_chunk(rng.uniform(-1, 1, size=(n_envs, spec.act_steps, spec.act_dim)))
+            steps += int(res.steps.sum())
+        rates.append(steps / (time.perf_counter() - t0))
     env.close()
-    return rate
+    return max(rates)
 
 
 def method_throughput(spec: TrialSpec, iterations: int = 2, warmup: int = 1) -> dict[str, Any]:
     """Fine-tuning throughput of one method after `warmup` iterations: env steps/s, wall-clock split
-    by phase, NFE per env step, peak RSS of this process."""
+    by phase, NFE per env step, peak RSS of this process. Steady state: with warmup > 0 the method's
+    critic-only warm-up iterations (critic_warmup_iters, e.g. DPPO's manipulation preset) are
+    warm-up too, so every measured iteration updates the policy."""
     torch.set_num_threads(spec.threads)
     method, ctx = build_method(spec)
+    if warmup:
+        warmup = max(warmup, 1 + getattr(method.cfg, "critic_warmup_iters", 0))
     for _ in range(warmup):
         method.train_iteration()
     steps0, nfe0, before, t0 = ctx.counters.env_steps, ctx.policy.nfe, timing.snapshot(), time.perf_counter()
