@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from bench.data import Episode, chunk_dataset
-from bench.policies.nets import DenoiserUNet1D
+from bench.policies.nets import ACTIVATIONS, DenoiserUNet1D, mlp
 from bench.trial import TrialSpec, build_method, run_trial
 from suites.base import ObsHistory
 from suites.toy import ToySuite
@@ -70,3 +70,18 @@ def test_evaluate_pads_a_short_last_batch():
     assert rets.shape == (64,) and succ.shape == (64,)
     alone, _ = evaluate(suite.make_env("bandit", 4, 0), norm, lambda o: torch.zeros(o.shape[0], 1, 2), ids[60:])
     np.testing.assert_array_equal(rets[60:], alone)
+
+
+@pytest.mark.parametrize("activation", sorted(ACTIVATIONS))
+@pytest.mark.parametrize("residual", [False, True])
+def test_mlp_direct_forward_equals_module_by_module(activation, residual):
+    """MLP.forward calls the kernels directly; it must equal nn.Sequential's module-by-module forward bit
+    for bit, outputs and gradients."""
+    torch.manual_seed(0)
+    net = mlp(7, (16, 16, 16), 3, activation, residual)
+    x = torch.randn(5, 7)
+    fast, slow = net(x), torch.nn.Sequential.forward(net, x)
+    assert torch.equal(fast, slow)
+    g_fast = torch.autograd.grad(fast.sum(), list(net.parameters()))
+    g_slow = torch.autograd.grad(torch.nn.Sequential.forward(net, x).sum(), list(net.parameters()))
+    assert all(torch.equal(a, b) for a, b in zip(g_fast, g_slow))
