@@ -11,7 +11,6 @@ import resource
 import subprocess
 import sys
 import time
-from dataclasses import replace
 from typing import Any
 
 import numpy as np
@@ -81,14 +80,17 @@ def run_perf(suite_name: str, tasks: list[str], methods: list[str], budget: str 
     suite = SUITES.get(suite_name)()
     out: dict[str, Any] = {"suite": suite_name, "budget": budget, "threads": 1, "ceilings": {}, "methods": []}
     for task in tasks:
-        spec0 = TrialSpec(suite_name, task, methods[0], 0, budget, overrides)
-        n_envs = trial_config(spec0)[1].n_envs(trial_config(spec0)[3])
-        ceiling = env_ceiling(suite, task, n_envs)
-        out["ceilings"][task] = {"n_envs": n_envs, "env_steps_per_s": ceiling}
-        log(f"{suite_name}/{task}: raw env ceiling {ceiling:,.0f} env steps/s ({n_envs} envs, random actions)")
         for m in methods:
-            row = _in_subprocess(replace(spec0, method=m), iterations)
+            # the ceiling is measured right before each method, with that method's number of envs: this
+            # machine's speed drifts by up to ~20% over minutes, so a ratio only holds for adjacent runs
+            spec = TrialSpec(suite_name, task, m, 0, budget, overrides)
+            n_envs = trial_config(spec)[1].n_envs(trial_config(spec)[3])
+            ceiling = env_ceiling(suite, task, n_envs)
+            out["ceilings"].setdefault(task, []).append({"method": m, "n_envs": n_envs, "env_steps_per_s": ceiling})
+            log(f"{suite_name}/{task}: raw env ceiling {ceiling:,.0f} env steps/s ({n_envs} envs, random actions)")
+            row = _in_subprocess(spec, iterations)
             if "error" not in row:
+                row["ceiling_env_steps_per_s"] = ceiling
                 row["fraction_of_ceiling"] = row["env_steps_per_s"] / ceiling
             out["methods"].append(row)
             log(format_row(row))

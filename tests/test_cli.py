@@ -237,7 +237,8 @@ def test_perf_command_writes_its_table(capfd, tmp_path):
                           "--budget", "smoke", "--iterations", "1", "--report-trials", "0", "--json", out)
     assert rc == 0, err
     data = json.loads(out.read_text())
-    assert data["ceilings"]["bandit"]["env_steps_per_s"] > 0
+    assert [c["method"] for c in data["ceilings"]["bandit"]] == ["gaussian_ppo", "dppo"]
+    assert all(c["env_steps_per_s"] > 0 for c in data["ceilings"]["bandit"])
     rows = {r["method"]: r for r in data["methods"]}
     assert set(rows) == {"gaussian_ppo", "dppo"} and all("error" not in r for r in rows.values())
     for r in rows.values():
