@@ -60,7 +60,20 @@ def method_throughput(spec: TrialSpec, iterations: int = 2, warmup: int = 1) -> 
     return {"suite": spec.suite, "task": spec.task, "method": spec.method, "budget": spec.budget,
             "iterations": iterations, "env_steps": steps, "wall_s": wall, "env_steps_per_s": steps / wall,
             "split_s": {k: split.get(k, 0.0) for k in timing.PHASES}, "nfe_per_env_step": nfe / max(steps, 1),
-            "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
+            "peak_rss_mb": peak_rss_mb()}
+
+
+def peak_rss_mb() -> float:
+    """This process's peak resident memory. VmHWM belongs to the address space, which exec replaces;
+    ru_maxrss survives fork + exec, so in a fresh subprocess it would report the parent's peak."""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
 def _in_subprocess(spec: TrialSpec, iterations: int) -> dict[str, Any]:
