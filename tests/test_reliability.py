@@ -163,27 +163,38 @@ def test_lost_ray_node_mid_sweep_gives_identical_results(tmp_path):
         ray.init(address=cluster.address, include_dashboard=False, log_to_driver=False)
         cluster.wait_for_nodes()
         logs: list[str] = []
-        killed = threading.Event()
         smoke = get_budget("smoke")
         n_evals = smoke.env_steps // smoke.eval_every + 1
+        # A removal that lands just as the victim's trial finishes retries nothing (the trial's result
+        # is already in flight), so the scenario gets up to three tries, each on a fresh node pair.
+        for attempt in range(3):
+            out, victim = tmp_path / f"ray{attempt}", workers[0]
+            stop, removed = threading.Event(), threading.Event()
 
-        def kill_a_node_once_running():
-            ckpts = tmp_path / "ray" / ".checkpoints"
-            while not killed.is_set():
-                if _in_flight(ckpts, n_evals) >= 2:  # both nodes are inside a trial
-                    cluster.remove_node(workers[0], allow_graceful=False)
-                    killed.set()
-                time.sleep(0.05)
+            def kill_a_node_once_running(out=out, victim=victim, stop=stop, removed=removed):
+                while not stop.is_set():
+                    if _in_flight(out / ".checkpoints", n_evals) >= 2:  # both nodes are inside a trial
+                        cluster.remove_node(victim, allow_graceful=False)
+                        removed.set()
+                        return
+                    time.sleep(0.05)
 
-        t = threading.Thread(target=kill_a_node_once_running, daemon=True)
-        t.start()
-        summary = run_sweep(grid, tmp_path / "ray", "ray", log=logs.append)
-        killed.set()
-        assert summary["failed"] == 0, logs
-        df = res.load(tmp_path / "ray")
-        assert df["attempts"].max() >= 2, "the lost node's trial was retried and recorded"
-        assert df["attempts"].max() <= 3
-        pd.testing.assert_frame_equal(_table(tmp_path / "ray"), _table(tmp_path / "serial"))
+            t = threading.Thread(target=kill_a_node_once_running, daemon=True)
+            t.start()
+            summary = run_sweep(grid, out, "ray", log=logs.append)
+            stop.set()
+            t.join()
+            assert summary["failed"] == 0, logs
+            df = res.load(out)
+            assert df["attempts"].max() <= 3
+            pd.testing.assert_frame_equal(_table(out), _table(tmp_path / "serial"))
+            if removed.is_set():
+                workers[0] = cluster.add_node(num_cpus=1)
+                cluster.wait_for_nodes()
+            if removed.is_set() and df["attempts"].max() >= 2:
+                break  # the lost node's trial was retried, recorded, and the table is unchanged
+        else:
+            pytest.fail("in three tries no removed node's trial was retried and recorded")
     finally:
         ray.shutdown()
         cluster.shutdown()
