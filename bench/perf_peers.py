@@ -38,10 +38,12 @@ DPPO_REFERENCE = (("n_envs", "40"), ("n_steps", "500"), ("batch_size", "50000"),
 def sb3_vs_gaussian_ppo(rollouts: int = 2, log=print) -> dict[str, Any]:
     import gymnasium as gym
     from stable_baselines3 import PPO
+    from stable_baselines3.common.logger import Logger
 
     torch.set_num_threads(1)
     ours = method_throughput(TrialSpec("gym", "hopper", "gaussian_ppo", 0, "smoke", SB3_MATCHED), rollouts)
     model = PPO("MlpPolicy", gym.make("Hopper-v5"), seed=0, device="cpu", verbose=0)
+    model.set_logger(Logger(None, []))  # no /tmp/SB3-<date> folder per learn()
     model.learn(2048)  # warm-up rollout + update, as ours had one
     t0 = time.perf_counter()
     model.learn(2048 * rollouts, reset_num_timesteps=False)

@@ -125,12 +125,14 @@ def expert(task: str, recipe: ExpertRecipe, log=print) -> tuple[Path, dict]:
 def _train(recipe: ExpertRecipe, root: Path, log) -> dict:
     import torch
     from stable_baselines3 import PPO
+    from stable_baselines3.common.logger import Logger
 
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
         t0 = time.perf_counter()
         model = PPO("MlpPolicy", _make(recipe.env_id), seed=recipe.seed, device="cpu", verbose=0)
+        model.set_logger(Logger(None, []))  # SB3's default logger makes a /tmp/SB3-<date> folder per learn()
         seeds = [10**6 + i for i in range(recipe.eval_episodes)]
         evals = []
         while model.num_timesteps < recipe.max_steps:
