@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import importlib
 from abc import ABC, abstractmethod
 from contextlib import contextmanager
 from dataclasses import dataclass, replace
@@ -172,9 +173,15 @@ class Suite(ABC):
     default_tasks: ClassVar[tuple[str, ...]]
     family: ClassVar[str] = "toy"  # selects method presets: toy | locomotion | manipulation
     eval_rule: ClassVar[str] = ""  # one line stating the evaluation protocol, written into results
+    requires: ClassVar[tuple[tuple[str, str], ...]] = ()  # (module to import, pip requirement) pairs
 
-    def check_available(self) -> None:  # noqa: B027 - optional hook
-        """Raise UserError naming the missing optional dependency, if any."""
+    def check_available(self) -> None:
+        """Raise UserError naming the first missing optional dependency in `requires`, if any."""
+        for module, requirement in self.requires:
+            try:
+                importlib.import_module(module)
+            except ImportError:
+                raise UserError(f"suite {self.name!r} needs {module}: pip install '{requirement}'") from None
 
     @abstractmethod
     def spec(self, task: str) -> EnvSpec: ...

@@ -26,7 +26,6 @@ import numpy as np
 
 from bench.config import Budget, stable_hash
 from bench.data import Episode, cache_dir
-from bench.errors import UserError
 from bench.registry import register_suite
 from suites.base import EnvSpec, GymChunkVecEnv, Suite, preserved_global_rng
 
@@ -160,17 +159,10 @@ class GymSuite(Suite):
     eval_rule = ("one 1000-step episode per fixed reset seed; score = D4RL-style normalized return "
                  "(-v2 references, v5 envs)")
     max_eval_envs = 16
+    requires = (("gymnasium", "gymnasium[mujoco]"), ("mujoco", "mujoco"), ("stable_baselines3", "stable-baselines3"))
 
     def __init__(self):
         self.smoke = False  # set by budget("smoke"): tiny expert, few demos
-
-    def check_available(self):
-        for mod, pkg in (("gymnasium", "gymnasium[mujoco]"), ("mujoco", "mujoco"),
-                         ("stable_baselines3", "stable-baselines3")):
-            try:
-                __import__(mod)
-            except ImportError:
-                raise UserError(f"suite 'gym' needs {pkg}: pip install '{pkg}'") from None
 
     def spec(self, task):
         env_id, r_random, r_expert, _, _ = TASKS[task]

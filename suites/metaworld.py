@@ -20,7 +20,6 @@ import numpy as np
 
 from bench.config import Budget
 from bench.data import Episode
-from bench.errors import UserError
 from bench.registry import register_suite
 from suites.base import EnvSpec, GymChunkVecEnv, Suite, preserved_global_rng
 
@@ -76,12 +75,7 @@ class MetaWorldSuite(Suite):
     eval_rule = ("one 500-step episode per fixed state id (MT1 train task id % 50); "
                  "success = info['success'] at any step")
     max_eval_envs = 10
-
-    def check_available(self):
-        try:
-            import metaworld  # noqa: F401
-        except ImportError:
-            raise UserError("suite 'metaworld' needs Meta-World: pip install 'metaworld==3.1.1'") from None
+    requires = (("metaworld", "metaworld==3.1.1"),)
 
     def spec(self, task):
         # Observations are positions in metres, quaternions and gripper openings: [-1, 1] is the

@@ -25,7 +25,6 @@ import numpy as np
 
 from bench.config import Budget
 from bench.data import Episode
-from bench.errors import UserError
 from bench.registry import register_suite
 from suites.base import EnvSpec, GymChunkVecEnv, Suite, preserved_global_rng
 
@@ -149,12 +148,7 @@ class RobosuiteSuite(Suite):
     eval_rule = ("one episode per fixed state id (Lift 100, Stack/PickPlaceCan 200 steps); "
                  "success = env._check_success() at any step")
     max_eval_envs = 8
-
-    def check_available(self):
-        try:
-            import robosuite  # noqa: F401
-        except ImportError:
-            raise UserError("suite 'robosuite' needs robosuite: pip install 'robosuite==1.5.2'") from None
+    requires = (("robosuite", "robosuite==1.5.2"),)
 
     def spec(self, task):
         obs_dim, horizon = TASKS[task]
