@@ -120,13 +120,9 @@ def cmd_run(args) -> int:
         raise UserError(f"--threads must be a positive integer, got {args.threads}")
     if args.gpus_per_trial < 0:
         raise UserError("--gpus-per-trial must be >= 0")
-    if args.device not in ("auto", "cpu") and args.scheduler == "ray" and args.ray_address:
-        if not args.device.startswith("cuda"):  # a remote cluster's GPUs cannot be checked from here
-            raise UserError(f"unknown device {args.device!r}; accepted: auto, cpu, cuda, cuda:N")
-    else:
-        from bench.trial import resolve_device
+    from bench.trial import resolve_device
 
-        resolve_device(args.device)
+    resolve_device(args.device, local=not (args.scheduler == "ray" and args.ray_address))  # remote GPUs: theirs
     suite.check_available()
     grid = build_grid(args.suite, tasks, methods, seeds, args.budget, parse_sets(args.sets), args.threads,
                       args.device)

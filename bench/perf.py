@@ -97,7 +97,8 @@ def run_perf(suite_name: str, tasks: list[str], methods: list[str], budget: str 
             # the ceiling is measured right before each method, with that method's number of envs: this
             # machine's speed drifts by up to ~20% over minutes, so a ratio only holds for adjacent runs
             spec = TrialSpec(suite_name, task, m, 0, budget, overrides)
-            n_envs = trial_config(spec)[1].n_envs(trial_config(spec)[3])
+            _, method_cls, _, cfg, _ = trial_config(spec)
+            n_envs = method_cls.n_envs(cfg)
             ceiling = env_ceiling(suite, task, n_envs)
             out["ceilings"].setdefault(task, []).append({"method": m, "n_envs": n_envs, "env_steps_per_s": ceiling})
             log(f"{suite_name}/{task}: raw env ceiling {ceiling:,.0f} env steps/s ({n_envs} envs, random actions)")

@@ -55,17 +55,19 @@ def sb3_vs_gaussian_ppo(rollouts: int = 2, log=print) -> dict[str, Any]:
     return out
 
 
-def dppo_reference_iteration(log=print) -> dict[str, Any]:
+def dppo_reference_iteration(log=print, device: str = "cpu") -> dict[str, Any]:
     """One DPPO iteration at the reference config, fp32 (the reference's precision) and with the opt-in
-    bf16 denoiser (policy.precision=bf16), measured one after the other in this process."""
+    bf16 denoiser (policy.precision=bf16), measured one after the other in this process on `device`."""
     out = {}
     for precision in ("fp32", "bf16"):
         over = DPPO_REFERENCE + ((("policy.precision", "bf16"),) if precision == "bf16" else ())
-        r = method_throughput(TrialSpec("gym", "hopper", "dppo", 0, "smoke", over), iterations=1, warmup=0)
+        r = method_throughput(TrialSpec("gym", "hopper", "dppo", 0, "smoke", over, device=device), iterations=1,
+                              warmup=0)
         s = r["split_s"]
-        log(f"DPPO, reference Hopper config, {precision}: {r['wall_s']:.1f} s per iteration of {r['env_steps']:,} "
-            f"env steps ({r['env_steps_per_s']:,.0f}/s): env {s['env']:.1f} s, sampling {s['sample']:.1f} s, "
-            f"value pass {s['value']:.1f} s, update {s['update']:.1f} s; NFE/env step {r['nfe_per_env_step']:.1f}")
+        log(f"DPPO, reference Hopper config, {precision} on {device}: {r['wall_s']:.1f} s per iteration of "
+            f"{r['env_steps']:,} env steps ({r['env_steps_per_s']:,.0f}/s): env {s['env']:.1f} s, "
+            f"sampling {s['sample']:.1f} s, value pass {s['value']:.1f} s, update {s['update']:.1f} s; "
+            f"NFE/env step {r['nfe_per_env_step']:.1f}")
         out[precision] = r
     log("  (the reference's own code, driven outside this repository on this machine, 1 thread: 73.2 s per "
         "iteration = env 6.8, sampling 13.0, old-logprob/value 5.2, update 48.0)")

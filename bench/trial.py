@@ -94,16 +94,17 @@ def versions() -> dict[str, str]:
     return out
 
 
-def resolve_device(name: str) -> str:
-    """'auto' -> 'cuda' when torch sees a GPU, else 'cpu'. Anything else must be a device torch can
-    use here (UserError otherwise)."""
+def resolve_device(name: str, local: bool = True) -> str:
+    """'auto' -> 'cuda' when torch sees a GPU, else 'cpu'. Anything else must be a cpu or cuda device
+    that torch can use here (UserError otherwise). local=False (a remote cluster's workers decide)
+    checks only the name and leaves 'auto' as it is."""
     if name == "auto":
-        return "cuda" if torch.cuda.is_available() else "cpu"
+        return name if not local else "cuda" if torch.cuda.is_available() else "cpu"
     try:
         dev = torch.device(name)
     except (RuntimeError, ValueError):
         raise UserError(f"unknown device {name!r}; accepted: auto, cpu, cuda, cuda:N") from None
-    if dev.type == "cuda" and not torch.cuda.is_available():
+    if local and dev.type == "cuda" and not torch.cuda.is_available():
         raise UserError(f"device {name!r} requested but torch sees no CUDA GPU here; use --device cpu or auto")
     if dev.type not in ("cpu", "cuda"):
         raise UserError(f"unsupported device {name!r}; accepted: auto, cpu, cuda, cuda:N")

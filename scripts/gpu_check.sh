@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The prepared CUDA check (for a machine with a GPU; CI has none): every method's smoke trial on the
-# toy suite with its networks on the GPU, the device each trial recorded, and one DPPO throughput
-# measurement at the reference Hopper config on cuda. Run from the repository root after scripts/setup.sh.
+# toy suite with its networks on the GPU, the device each trial recorded, and DPPO throughput
+# at the reference Hopper config on cuda (fp32 and bf16). Run from the repository root after scripts/setup.sh.
 set -euo pipefail
 export RAY_AUTH_MODE=disabled DIFFRL_BENCH_CACHE="${DIFFRL_BENCH_CACHE:-$(mktemp -d)}"
 out="${1:-$(mktemp -d)}"
@@ -16,8 +16,4 @@ for (m, st, meta) in df.groupby("trial_id").tail(1)[["method", "status", "meta"]
     print(f"{m:14s} {st:6s} device={json.loads(meta).get('device')}")
 assert (df.status == "ok").all(), df[df.status != "ok"].error.iloc[0]
 PY
-.venv/bin/python -c "
-from bench.perf import method_throughput; from bench.perf_peers import DPPO_REFERENCE; from bench.trial import TrialSpec
-from dataclasses import replace
-r = method_throughput(replace(TrialSpec('gym', 'hopper', 'dppo', 0, 'smoke', DPPO_REFERENCE), device='cuda'), 1, 0)
-print('DPPO reference config on cuda:', round(r['wall_s'], 1), 's per iteration', {k: round(v, 1) for k, v in r['split_s'].items()})"
+.venv/bin/python -c "from bench.perf_peers import dppo_reference_iteration; dppo_reference_iteration(device='cuda')"
