@@ -27,10 +27,13 @@ def gae(rewards, values, next_values, terminated, ended, gamma: float, lam: floa
 
 
 class RunningReturnStd:
-    """Divides rewards by a running std of the discounted return (DPPO's reward scaling)."""
+    """DPPO's reward scaling: rewards divided by a running std of the discounted return, then clipped.
 
-    def __init__(self, n_envs: int, gamma: float, eps: float = 1e-8):
-        self.gamma, self.eps = gamma, eps
+    As the reference: the running return uses gamma = 0.99 whatever the task's discount, the
+    variance update divides M2 by (count - 1), and scaled rewards are clipped to +-clip (10)."""
+
+    def __init__(self, n_envs: int, gamma: float = 0.99, clip: float = 10.0, eps: float = 1e-8):
+        self.gamma, self.clip, self.eps = gamma, clip, eps
         self.ret = np.zeros(n_envs)
         self.count, self.mean, self.var = 1e-4, 0.0, 1.0
 
@@ -38,18 +41,18 @@ class RunningReturnStd:
         b_mean, b_var, b_n = x.mean(), x.var(), x.size
         delta, tot = b_mean - self.mean, self.count + b_n
         self.mean += delta * b_n / tot
-        self.var = (self.var * self.count + b_var * b_n + delta**2 * self.count * b_n / tot) / tot
+        self.var = (self.var * self.count + b_var * b_n + delta**2 * self.count * b_n / tot) / (tot - 1)
         self.count = tot
 
     def __call__(self, rewards: np.ndarray, ended: np.ndarray) -> np.ndarray:
-        """rewards, ended (T, N) -> scaled rewards (T, N)."""
+        """rewards, ended (T, N) -> scaled rewards (T, N), clipped to +-clip."""
         rets = np.zeros_like(rewards)
         for t in range(len(rewards)):
             self.ret = self.ret * self.gamma + rewards[t]
             rets[t] = self.ret
             self.ret = self.ret * (1 - ended[t])
         self._update(rets)
-        return rewards / np.sqrt(self.var + self.eps)
+        return np.clip(rewards / np.sqrt(self.var + self.eps), -self.clip, self.clip)
 
     def state_dict(self) -> dict:
         return {"ret": torch.as_tensor(self.ret), "count": self.count, "mean": self.mean, "var": self.var}

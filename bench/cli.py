@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import signal
 import sys
 from dataclasses import asdict
 from pathlib import Path
@@ -40,6 +41,9 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--gpus-per-trial", type=float, default=0.0)
     run.add_argument("--device", default="auto",
                      help="where each trial's networks run: auto (cuda when available), cpu, cuda, cuda:N")
+    run.add_argument("--dry-run", action="store_true",
+                     help="print the plan (trials, iterations, evaluation points, estimated time); run nothing")
+    run.add_argument("--json", action="store_true", help="with --dry-run: the plan as JSON")
 
     rep = sub.add_parser("report", help="regenerate the leaderboard from results")
     rep.add_argument("--results", default="results")
@@ -78,17 +82,28 @@ def _positive_int(text: str, what: str) -> int:
 
 def cmd_list(args) -> None:
     from bench.config import BUDGETS
+    from bench.plan import schedule
     from bench.registry import METHODS, SUITES
+    from bench.trial import resolve_config
 
     suites = {}
     for n in SUITES.names():
         s = SUITES.get(n)()
-        suites[n] = {"tasks": list(s.tasks), "default_tasks": list(s.default_tasks), "family": s.family}
+        budgets_here, iterations = {}, {}
+        for b in BUDGETS.values():
+            eff = SUITES.get(n)().budget(b)
+            budgets_here[b.name] = asdict(eff)
+            iterations[b.name] = {  # the fewest over the suite's tasks (group methods: a lower bound)
+                m: min(schedule(eff.env_steps, METHODS.get(m).env_steps_per_iteration(
+                    resolve_config(METHODS.get(m), s, eff, {}), s.spec(t)), eff.eval_every)[0] for t in s.tasks)
+                for m in METHODS.names()}
+        suites[n] = {"tasks": list(s.tasks), "default_tasks": list(s.default_tasks), "family": s.family,
+                     "budgets": budgets_here, "iterations": iterations}
     methods = {}
     for n in METHODS.names():
         m = METHODS.get(n)
-        methods[n] = {"policy": m.policy, "config": asdict(m.Config()), "presets": m.presets,
-                      "group_resets": m.needs_group_resets}
+        methods[n] = {"policy": m.policy, "eval_sampler": m.eval_sampler, "config": asdict(m.Config()),
+                      "presets": m.presets, "group_resets": m.needs_group_resets}
     budgets = {n: asdict(b) for n, b in BUDGETS.items()}
     if args.json:
         print(json.dumps({"suites": suites, "methods": methods, "budgets": budgets}, indent=2, default=str))
@@ -98,7 +113,7 @@ def cmd_list(args) -> None:
         print(f"  {n:10s} tasks: {', '.join(s['tasks'])}\n  {'':10s} default: {', '.join(s['default_tasks'])}")
     print("methods:")
     for n, m in methods.items():
-        print(f"  {n:14s} policy: {m['policy']}")
+        print(f"  {n:14s} policy: {m['policy']:9s} evaluated with: {m['eval_sampler']}")
     print("budgets:")
     for n, b in budgets.items():
         print(f"  {n:9s} env_steps {b['env_steps']:>10,}  eval every {b['eval_every']:,}  seeds {b['seeds']}")
@@ -108,12 +123,17 @@ def cmd_run(args) -> int:
     from bench.config import get_budget, parse_sets
     from bench.registry import METHODS, SUITES
     from bench.scheduler import build_grid, run_sweep
+    from bench.trial import resolve_budget
 
     suite = SUITES.get(args.suite)()
-    budget = get_budget(args.budget)
+    get_budget(args.budget)
+    sets = parse_sets(args.sets)
+    budget = resolve_budget(suite, args.budget, sets)
     methods = METHODS.parse_list(args.methods)
     tasks = suite.resolve_tasks(args.tasks)
     seeds = _positive_int(args.seeds, "--seeds") if args.seeds is not None else budget.seeds
+    if args.json and not args.dry_run:
+        raise UserError("--json goes with --dry-run (the plan as JSON); a sweep's results are in --results")
     if args.workers is not None and args.workers < 1:
         raise UserError(f"--workers must be a positive integer, got {args.workers}")
     if args.threads < 1:
@@ -123,9 +143,14 @@ def cmd_run(args) -> int:
     from bench.trial import resolve_device
 
     resolve_device(args.device, local=not (args.scheduler == "ray" and args.ray_address))  # remote GPUs: theirs
+    grid = build_grid(args.suite, tasks, methods, seeds, args.budget, sets, args.threads, args.device)
+    if args.dry_run:
+        from bench.plan import format_plan, plan, to_json
+
+        out = plan(grid, Path(args.results), args.workers or (1 if args.scheduler == "serial" else os.cpu_count()))
+        print(to_json(out) if args.json else format_plan(out))
+        return 0
     suite.check_available()
-    grid = build_grid(args.suite, tasks, methods, seeds, args.budget, parse_sets(args.sets), args.threads,
-                      args.device)
     if args.gpus_per_trial > 0 and (args.scheduler == "serial" or not args.ray_address):  # this machine's GPUs
         import torch
 
@@ -133,7 +158,16 @@ def cmd_run(args) -> int:
             raise UserError("--gpus-per-trial > 0 but no CUDA device is available; use --gpus-per-trial 0")
     summary = run_sweep(grid, Path(args.results), args.scheduler, args.workers, args.ray_address,
                         args.gpus_per_trial, log=lambda s: print(s, flush=True))
+    if summary.get("stopped_by"):
+        name = signal.Signals(summary["stopped_by"]).name
+        print(f"stopped by {name}: {summary['ran']} trials finished ({summary['failed']} failed) and saved, "
+              f"{summary['not_run']} not finished; rerun the same command to resume", flush=True)
+        return 128 + int(summary["stopped_by"])
     print(f"done: {summary['ran']} ran, {summary['failed']} failed; results in {args.results}/")
+    if summary["failed"]:
+        for label in summary["failed_trials"]:
+            print(f"failed: {label}")
+        return 1  # a script or CI job can tell: 0 only when every trial it ran is ok
     return 0
 
 

@@ -23,7 +23,7 @@ class Budget:
     eval_every: int  # env steps between evaluations (the pretrained policy is evaluated at step 0)
     eval_episodes: int
     demo_episodes: int
-    pretrain_steps: int  # behaviour-cloning gradient steps
+    pretrain_steps: int  # cap on behaviour-cloning gradient steps (early stopping on held-out loss)
     seeds: int  # default number of seeds
     # Rollout size applied to every method alike (fields a method config does not have are skipped).
     rollout: dict[str, int] = field(default_factory=dict)
@@ -35,10 +35,10 @@ BUDGETS: dict[str, Budget] = {
         Budget("smoke", 1_536, 768, 16, 40, 300, 2,
                {"n_envs": 8, "n_steps": 16, "batch_size": 256, "update_epochs": 2,
                 "n_groups": 4, "group_size": 4}),
-        Budget("quick", 40_000, 8_000, 64, 200, 3_000, 3,
+        Budget("quick", 40_000, 8_000, 64, 200, 20_000, 3,
                {"n_envs": 32, "n_steps": 32, "batch_size": 1024, "n_groups": 8, "group_size": 8}),
-        Budget("standard", 1_000_000, 50_000, 100, 1_000, 20_000, 5, {}),
-        Budget("paper", 10_000_000, 200_000, 200, 4_000, 50_000, 10, {}),
+        Budget("standard", 1_000_000, 50_000, 100, 1_000, 50_000, 5, {}),
+        Budget("paper", 10_000_000, 200_000, 200, 4_000, 100_000, 10, {}),
     ]
 }
 
@@ -47,6 +47,20 @@ def get_budget(name: str) -> Budget:
     if name not in BUDGETS:
         raise UserError(f"unknown budget {name!r}; accepted: {', '.join(BUDGETS)}")
     return BUDGETS[name]
+
+
+def customize_budget(budget: Budget, overrides: dict[str, str]) -> Budget:
+    """Apply `--set budget.FIELD=VALUE` items (keys without the prefix), typed and checked like every
+    override; the name stays (a customized budget is told apart by its content hash)."""
+    if "name" in overrides:
+        raise UserError("--set budget.name: a budget's name is chosen with --budget; set its fields instead")
+    if "rollout" in overrides:
+        raise UserError("--set budget.rollout: set the rollout fields themselves, e.g. --set n_envs=16")
+    out = apply_overrides(budget, overrides, prefix="budget.")
+    for f in ("env_steps", "eval_every", "eval_episodes", "demo_episodes", "pretrain_steps", "seeds"):
+        if getattr(out, f) < 1:
+            raise UserError(f"--set budget.{f}={getattr(out, f)}: must be a positive integer")
+    return out
 
 
 # ---------------------------------------------------------------------------------------------

@@ -2,14 +2,21 @@
 
 from __future__ import annotations
 
+import fcntl
+import hashlib
 import json
 import os
+import sys
+import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TypeVar
 
 import numpy as np
 import torch
 
+T = TypeVar("T")
 
 @dataclass
 class Episode:
@@ -29,8 +36,37 @@ def cache_dir() -> Path:
     return Path(root)
 
 
+def file_sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def load_or_build(path: Path, load: Callable[[Path], T], build: Callable[[Path], None], what: str) -> T:
+    """A verified cache entry: `load(path)` (which must raise on a damaged file); a missing entry is
+    built first with `build(path)`; a corrupt or truncated one is moved aside, rebuilt (builders are
+    deterministic: the same bits) and reported in one warning line. A lock file next to the entry makes
+    concurrent sweeps sharing the cache build it once."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path.with_name(path.name + ".lock"), "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if path.exists():
+            try:
+                return load(path)
+            except Exception as exc:
+                aside = path.with_name(f"{path.name}.corrupt-{time.strftime('%Y%m%d%H%M%S')}")
+                os.replace(path, aside)
+                print(f"bench: warning: {what} cache entry {path} is corrupt ({type(exc).__name__}); "
+                      f"moved to {aside.name} and rebuilt", file=sys.stderr, flush=True)
+        build(path)
+        return load(path)
+
+
 def save_episodes(path: Path, episodes: list[Episode], provenance: dict) -> None:
-    """One .npz with concatenated arrays and episode lengths, plus a JSON provenance file; atomic."""
+    """One .npz with concatenated arrays and episode lengths, plus a JSON provenance file with the
+    npz's SHA-256 (checked by load_episodes); atomic."""
     path.parent.mkdir(parents=True, exist_ok=True)
     lengths = np.array([len(e) for e in episodes], dtype=np.int64)
     tmp = path.with_suffix(".tmp.npz")
@@ -43,11 +79,17 @@ def save_episodes(path: Path, episodes: list[Episode], provenance: dict) -> None
         terminated=np.array([e.terminated for e in episodes]),
         success=np.array([e.success for e in episodes]),
     )
+    provenance = {**provenance, "sha256": file_sha256(tmp)}
     path.with_suffix(".json").write_text(json.dumps(provenance, indent=2, sort_keys=True, default=str))
     os.replace(tmp, path)
 
 
 def load_episodes(path: Path) -> list[Episode]:
+    """Raises ValueError when the file's SHA-256 differs from the one its provenance recorded."""
+    meta = path.with_suffix(".json")
+    recorded = json.loads(meta.read_text()).get("sha256") if meta.exists() else None
+    if recorded is not None and file_sha256(path) != recorded:
+        raise ValueError(f"{path.name}: content hash differs from the recorded one")
     with np.load(path) as z:
         ends = np.cumsum(z["lengths"])
         starts = ends - z["lengths"]

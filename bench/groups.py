@@ -15,8 +15,8 @@ from bench.rollout import EpisodeBatch, PolicyFn, collect_episodes
 @dataclass
 class GroupBatch:
     episodes: EpisodeBatch  # (T, N = n_groups * G) padded chunk steps, mask marks real ones
-    scores: np.ndarray  # (n_groups, G) episode scores
-    advantages: np.ndarray  # (n_groups, G)
+    scores: np.ndarray  # (n_active, G) episode scores of the groups that ran (all but at a budget's end)
+    advantages: np.ndarray  # (n_groups, G), 0 for groups that did not run
     degenerate: np.ndarray  # (n_groups,) bool: zero-variance groups (no signal, advantages 0)
     diversity: float  # mean over groups of the mean pairwise L2 distance of first action chunks
 
@@ -66,9 +66,29 @@ def group_rollout(ctx, policy_fn: PolicyFn, n_groups: int, group_size: int, iter
         raise ValueError(f"env has {ctx.env.num_envs} sub-envs, expected n_groups x group_size = "
                          f"{n_groups * group_size}")
     ids = ctx.next_group_states(n_groups, group_size, iteration)
-    eps = collect_episodes(ctx.env, ctx.normalizer, policy_fn, ids, ctx.counters)
+    n_active, max_chunk_steps = budget_plan(ctx.steps_left(), n_groups, group_size, ctx.spec.max_episode_steps,
+                                            ctx.spec.act_steps)
+    active = np.arange(n_groups * group_size) < n_active * group_size
+    eps = collect_episodes(ctx.env, ctx.normalizer, policy_fn, ids, ctx.counters, active=active,
+                           max_chunk_steps=max_chunk_steps)
     rule = score_rule if score_rule != "auto" else ctx.spec.score
-    scores = episode_scores(eps.returns, eps.successes, rule).reshape(n_groups, group_size)
+    scores = episode_scores(eps.returns, eps.successes, rule).reshape(n_groups, group_size)[:n_active]
     adv, degenerate = group_advantages(scores, adv_mode, quasi_p, adv_clip)
-    div = first_chunk_diversity(eps.extras["actions"][0], group_size)
+    pad = n_groups - n_active  # groups the budget left out: no episodes, no signal
+    adv = np.concatenate([adv, np.zeros((pad, group_size))])
+    degenerate = np.concatenate([degenerate, np.ones(pad, bool)])
+    div = first_chunk_diversity(eps.extras["actions"][0][: n_active * group_size], group_size)
     return GroupBatch(eps, scores, adv, degenerate, div)
+
+
+def budget_plan(steps_left: int, n_groups: int, group_size: int, episode_steps: int,
+                act_steps: int) -> tuple[int, int | None]:
+    """-> (groups to run, chunk-step cap per episode or None) so that a group rollout ends within one
+    vector step of the budget: all groups when their longest possible episodes fit in steps_left;
+    else as many whole groups as fit; else one group with episodes cut after
+    ceil(steps_left / (G x act_steps)) chunk steps."""
+    if steps_left >= n_groups * group_size * episode_steps:
+        return n_groups, None
+    if steps_left >= group_size * episode_steps:
+        return steps_left // (group_size * episode_steps), None
+    return 1, max(1, -(-steps_left // (group_size * act_steps)))

@@ -70,14 +70,18 @@ def minibatches(n: int, size: int, epochs: int, generator: torch.Generator):
 
 
 def chain_step_loss(policy, sc, obs, x, x_next, j, old_logp, adv, clip, timesteps=None,
-                    ref_net=None, beta: float = 0.0):
-    """PPO clip on B stored denoising transitions x -> x_next at sampler steps j (B,), plus
-    beta * closed-form KL to a reference denoiser with the same std: mean((mu - mu_ref)^2 / (2 std^2)).
-    -> (loss, {"pg_loss", "approx_kl", "clipfrac", "kl_ref"})."""
+                    ref_net=None, beta: float = 0.0, kl_to: str = "reference"):
+    """PPO clip on B stored denoising transitions x -> x_next at sampler steps j (B,), plus beta x a KL
+    penalty: kl_to="reference": closed-form KL to a reference denoiser with the same std,
+    mean((mu - mu_ref)^2 / (2 std^2)) (Flow-GRPO); kl_to="old": 0.5 mean((logp - logp_old)^2) to the
+    rollout policy (MixGRPO's script). -> (loss, {"pg_loss", "approx_kl", "clipfrac", "kl_ref"})."""
     new_logp, mean, std = policy.step_logprob(obs, x, x_next, j, sc, timesteps=timesteps)
     pg, kl, clipfrac = clipped_policy_loss(new_logp, old_logp, adv, clip)
     loss, kl_ref = pg, torch.zeros(())
-    if beta > 0:
+    if beta > 0 and kl_to == "old":
+        kl_ref = 0.5 * ((new_logp - old_logp) ** 2).mean()
+        loss = loss + beta * kl_ref
+    elif beta > 0:
         ts = policy.timesteps(sc) if timesteps is None else timesteps
         with torch.no_grad():
             ref_mean, _ = policy.step_dist(x, ts[j], ts[j + 1], obs, sc, True, ref_net)

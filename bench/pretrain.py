@@ -16,7 +16,7 @@ import numpy as np
 import torch
 
 from bench.config import apply_overrides, stable_hash
-from bench.data import Normalizer, cache_dir, chunk_dataset, demo_quality, load_episodes, save_episodes
+from bench.data import Normalizer, cache_dir, chunk_dataset, demo_quality, load_episodes, load_or_build, save_episodes
 from bench.policies.diffusion import DiffusionConfig, DiffusionPolicy
 from bench.policies.gaussian import GaussianConfig, GaussianPolicy
 from bench.seeding import derive_seed
@@ -29,7 +29,14 @@ class PretrainConfig:
     batch_size: int = 128
     weight_decay: float = 1e-6
     ema: float = 0.995
-    holdout: float = 0.1  # fraction of demo episodes kept out to report held-out loss
+    holdout: float = 0.1  # fraction of demo episodes kept out for early stopping and the held-out loss
+    # Early stopping: every check_every steps the EMA policy's held-out loss is measured (fixed noise);
+    # training stops after `patience` checks without a relative improvement of min_delta, keeping the
+    # best EMA weights. The budget's pretrain_steps is the cap (and the cosine schedule's length).
+    early_stopping: bool = True
+    check_every: int = 1000
+    patience: int = 3
+    min_delta: float = 0.01
 
 
 @dataclass(frozen=True)
@@ -94,10 +101,12 @@ def get_demos(suite, task: str, n_episodes: int):
     prov = {"suite": suite.name, "task": task, "episodes": n_episodes, "seed": seed, **suite.demo_provenance(task)}
     key = stable_hash(prov)
     path = cache_dir() / "demos" / suite.name / task / f"{key}.npz"
-    if not path.exists():
+
+    def build(p):
         episodes = suite.demos(task, n_episodes, seed)
-        save_episodes(path, episodes, {**prov, "quality": demo_quality(episodes)})
-    return load_episodes(path), key
+        save_episodes(p, episodes, {**prov, "quality": demo_quality(episodes)})
+
+    return load_or_build(path, load_episodes, build, f"{suite.name}/{task} demonstrations"), key
 
 
 def pretrain(suite, task: str, spec, family: str, settings: PolicySettings, steps: int, n_demos: int,
@@ -116,34 +125,40 @@ def pretrain(suite, task: str, spec, family: str, settings: PolicySettings, step
         torch.manual_seed(seed)
         policy = build_policy(family, settings, spec)
     normalizer = Normalizer.from_episodes(episodes).tile(spec.cond_steps)
-    if path.exists():
-        blob = torch.load(path, weights_only=False, map_location="cpu")
+
+    def load(p):  # tensors and plain data only (never unpickles objects); raises on a damaged file
+        blob = torch.load(p, weights_only=True, map_location="cpu")
         policy.load_state_dict(blob["policy"])
         normalizer.load_state_dict(blob["normalizer"])
-        return policy, normalizer, blob["info"]
-    policy.to_device(device)
-    info = _fit(policy, normalizer, episodes, spec, settings.pretrain, steps, seed)
-    policy.to_device("cpu")
-    info["device"] = torch.device(device).type
-    info.update(cache_key=key, demo_key=demo_key, demo_quality=demo_quality(episodes))
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(f".tmp{os.getpid()}")
-    torch.save({"policy": policy.state_dict(), "normalizer": normalizer.state_dict(), "info": info}, tmp)
-    os.replace(tmp, path)
+        return blob["info"]
+
+    def build(p):
+        policy.to_device(device)
+        info = _fit(policy, normalizer, episodes, spec, settings.pretrain, steps, seed)
+        policy.to_device("cpu")
+        info["device"] = torch.device(device).type
+        info.update(cache_key=key, demo_key=demo_key, demo_quality=demo_quality(episodes))
+        tmp = p.with_suffix(f".tmp{os.getpid()}")
+        torch.save({"policy": policy.state_dict(), "normalizer": normalizer.state_dict(), "info": info}, tmp)
+        os.replace(tmp, p)
+
+    info = load_or_build(path, load, build, f"{suite.name}/{task} pretrained {family} policy")
     return policy, normalizer, info
 
 
 def _fit(policy, normalizer, episodes, spec, cfg: PretrainConfig, steps: int, seed: int) -> dict:
+    """Behaviour cloning for at most `steps` gradient steps (see PretrainConfig for early stopping);
+    the policy ends with the kept EMA weights. -> info (steps run, best step, losses)."""
     gen = torch.Generator().manual_seed(seed)
-    n_hold = int(len(episodes) * cfg.holdout)
-    order = np.random.default_rng(seed).permutation(len(episodes))
-    train_eps = [episodes[i] for i in order[n_hold:]]
-    hold_eps = [episodes[i] for i in order[:n_hold]]
+    train_eps, hold_eps = split_demos(episodes, cfg.holdout, seed)
     obs, chunks = demo_tensors(train_eps, spec, normalizer)
+    held = demo_tensors(hold_eps, spec, normalizer) if hold_eps else None
     opt = torch.optim.AdamW(policy.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     ema = copy.deepcopy(policy)
     policy.train()
-    for step in range(steps):
+    best = (math.inf, 0, None)  # (held-out loss, step, EMA state)
+    checks_without_gain, step = 0, 0
+    while step < steps:
         lr = cfg.lr_min + 0.5 * (cfg.lr - cfg.lr_min) * (1 + math.cos(math.pi * step / max(steps, 1)))
         for g in opt.param_groups:
             g["lr"] = lr
@@ -155,13 +170,36 @@ def _fit(policy, normalizer, episodes, spec, cfg: PretrainConfig, steps: int, se
         with torch.no_grad():
             for pe, p in zip(ema.parameters(), policy.parameters()):
                 pe.lerp_(p, 1 - cfg.ema)
+        step += 1
+        if cfg.early_stopping and held is not None and step % cfg.check_every == 0 and step < steps:
+            h = _eval_loss(ema, *held, seed)
+            if h < best[0] * (1 - cfg.min_delta):
+                best, checks_without_gain = (h, step, copy.deepcopy(ema.state_dict())), 0
+            else:
+                checks_without_gain += 1
+                if checks_without_gain >= cfg.patience:
+                    break
+    final = _eval_loss(ema, *held, seed) if held is not None else math.inf
+    if best[2] is not None and best[0] < final:
+        ema.load_state_dict(best[2])
+    else:
+        best = (final, step, None)
     policy.load_state_dict(ema.state_dict())
     policy.nfe = 0
-    info = {"bc_steps": steps, "train_loss": float(_eval_loss(policy, obs, chunks, seed))}
-    if hold_eps:
-        info["heldout_loss"] = float(_eval_loss(policy, *demo_tensors(hold_eps, spec, normalizer), seed))
+    info = {"bc_steps": step, "bc_steps_cap": steps, "kept_step": best[1], "stopped_early": step < steps,
+            "train_loss": float(_eval_loss(policy, obs, chunks, seed))}
+    if held is not None:
+        info["heldout_loss"] = float(_eval_loss(policy, *held, seed))
     policy.nfe = 0
     return info
+
+
+def split_demos(episodes: list, holdout: float, seed: int) -> tuple[list, list]:
+    """-> (training episodes, held-out episodes): the split behaviour cloning uses for `seed` (the
+    trial's pretraining seed); methods that train on demonstrations use the same training part."""
+    n_hold = int(len(episodes) * holdout)
+    order = np.random.default_rng(seed).permutation(len(episodes))
+    return [episodes[i] for i in order[n_hold:]], [episodes[i] for i in order[:n_hold]]
 
 
 def demo_tensors(episodes, spec, normalizer):

@@ -18,8 +18,9 @@ RESULTS_FILE = "results.parquet"
 KEY = ["suite", "task", "method", "seed", "budget", "config_hash"]
 COLUMNS = KEY + [
     "trial_id", "status", "eval_index", "iteration", "env_steps", "wall_s", "nfe", "grad_steps", "episodes_seen",
-    "return_mean", "return_std", "success_rate", "normalized_score", "eval_episodes", "metrics",
-    "error", "config", "meta", "schema_version", "finished_at", "attempts",
+    "return_mean", "return_std", "success_rate", "normalized_score", "eval_episodes", "eval_sampler",
+    "eval_env_steps", "eval_s", "metrics",
+    "error", "config", "meta", "resume_exact", "schema_version", "finished_at", "attempts",
 ]
 
 
@@ -35,9 +36,11 @@ def records_to_frame(result: dict[str, Any], chash: str, finished_at: str) -> pd
     meta = dict(result["meta"])
     config = json.dumps(meta.pop("config", {}), sort_keys=True, default=str)
     attempts = int(meta.pop("attempts", 1))
+    resume_exact = bool(meta.get("resume_exact", True))
     base = {**key, "trial_id": trial_id(key), "status": result["status"], "error": result["error"],
             "config": config, "meta": json.dumps(meta, sort_keys=True, default=str),
-            "schema_version": RESULTS_SCHEMA_VERSION, "finished_at": finished_at, "attempts": attempts}
+            "resume_exact": resume_exact, "schema_version": RESULTS_SCHEMA_VERSION, "finished_at": finished_at,
+            "attempts": attempts}
     rows = [{**base, **{k: v for k, v in r.items() if k != "metrics"},
              "metrics": json.dumps(r["metrics"], sort_keys=True)} for r in result["records"]]
     if not rows:

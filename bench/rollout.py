@@ -6,6 +6,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 import torch
@@ -54,8 +55,11 @@ def _sample(policy_fn: PolicyFn, obs: torch.Tensor):
 class StepCollector:
     """Continuing rollouts over one vector env: episodes carry over between iterations."""
 
-    def __init__(self, env: ChunkVecEnv, normalizer: Normalizer, counters: Counters):
-        self.env, self.normalizer, self.counters = env, normalizer, counters
+    def __init__(self, env: ChunkVecEnv, normalizer: Normalizer, counters: Counters,
+                 steps_left: Callable[[], int] | None = None):
+        """steps_left() -> env steps left in the trial's budget: a collection never runs more chunk steps
+        than it takes to reach it (the last iteration of a trial is shortened)."""
+        self.env, self.normalizer, self.counters, self.steps_left = env, normalizer, counters, steps_left
         self.restart()
 
     def restart(self) -> None:
@@ -64,11 +68,28 @@ class StepCollector:
         self._ret = np.zeros(self.env.num_envs)
         self._succ = np.zeros(self.env.num_envs, bool)
 
+    def get_state(self) -> dict[str, Any]:
+        """The running episodes' decision-point observation and return / success so far."""
+        return {"obs": self.obs.clone(), "ret": self._ret.copy(), "succ": self._succ.copy()}
+
+    def set_state(self, state: dict[str, Any]) -> None:
+        self.obs = torch.as_tensor(state["obs"]).clone()
+        self._ret, self._succ = np.array(state["ret"], dtype=np.float64), np.array(state["succ"], dtype=bool)
+
     def _norm(self, obs: np.ndarray) -> torch.Tensor:
         return self.normalizer.obs(torch.as_tensor(obs, dtype=torch.float32))
 
+    def capped_steps(self, n_steps: int) -> int:
+        """n_steps, or fewer chunk steps where the budget ends sooner (at least one)."""
+        if self.steps_left is None:
+            return n_steps
+        per_step = self.env.num_envs * self.env.spec.act_steps
+        return max(1, min(n_steps, -(-self.steps_left() // per_step)))
+
     @torch.inference_mode()
     def collect(self, policy_fn: PolicyFn, n_steps: int) -> StepBatch:
+        """n_steps chunk steps of every env (fewer at the end of the budget, see capped_steps)."""
+        n_steps = self.capped_steps(n_steps)
         obs_l, rew, term, trunc, fin, extras_l = [], [], [], [], [], []
         returns, successes = [], []
         for _ in range(n_steps):
@@ -109,19 +130,28 @@ class EpisodeBatch:
     returns: np.ndarray  # (N,)
     successes: np.ndarray  # (N,) bool
     lengths: np.ndarray  # (N,) chunk steps
+    env_steps: np.ndarray  # (N,) env steps of each episode
 
 
 @torch.inference_mode()
 def collect_episodes(env: ChunkVecEnv, normalizer: Normalizer, policy_fn: PolicyFn, state_ids: np.ndarray,
-                     counters: Counters | None = None, keep: bool = True) -> EpisodeBatch:
+                     counters: Counters | None = None, keep: bool = True, active: np.ndarray | None = None,
+                     max_chunk_steps: int | None = None, end_on_success: bool = False) -> EpisodeBatch:
     """Run exactly one episode in every env, env i starting from state_ids[i]. Envs whose episode
-    ended keep stepping (autoreset) but their steps are masked out and not counted."""
+    ended keep stepping (autoreset) but their steps are masked out and not counted.
+    active (N,) bool: envs outside it run no episode (all masked, nothing counted); max_chunk_steps:
+    episodes are cut after that many chunk steps (the end of a trial's budget); end_on_success: an
+    episode ends at the chunk of its first success (Meta-World's evaluator's terminate-on-success)."""
     n = env.num_envs
     obs = normalizer.obs(torch.as_tensor(env.reset(state_ids), dtype=torch.float32))
-    alive = np.ones(n, bool)
+    alive = np.ones(n, bool) if active is None else np.asarray(active, bool).copy()
+    n_episodes = int(alive.sum())
     returns, successes, lengths = np.zeros(n), np.zeros(n, bool), np.zeros(n, np.int64)
+    env_steps = np.zeros(n, np.int64)
     obs_l, mask_l, rew_l, extras_l = [], [], [], []
-    while alive.any():
+    t = 0
+    while alive.any() and (max_chunk_steps is None or t < max_chunk_steps):
+        t += 1
         chunks, extras = _sample(policy_fn, obs)
         res = _act(env, normalizer, chunks)
         if counters is not None:
@@ -129,29 +159,35 @@ def collect_episodes(env: ChunkVecEnv, normalizer: Normalizer, policy_fn: Policy
         returns += res.reward * alive
         successes |= res.success & alive
         lengths += alive
+        env_steps += res.steps * alive
         if keep:
             obs_l.append(obs), mask_l.append(torch.as_tensor(alive.copy()))
             rew_l.append(torch.as_tensor(res.reward * alive, dtype=torch.float32)), extras_l.append(extras)
-        alive &= ~(res.terminated | res.truncated)
+        alive &= ~(res.terminated | res.truncated | (successes if end_on_success else False))
         obs = normalizer.obs(torch.as_tensor(res.obs, dtype=torch.float32))
     if counters is not None:
-        counters.episodes += n
+        counters.episodes += n_episodes
     if not keep:
-        return EpisodeBatch(torch.empty(0), torch.empty(0), torch.empty(0), {}, returns, successes, lengths)
+        return EpisodeBatch(torch.empty(0), torch.empty(0), torch.empty(0), {}, returns, successes, lengths,
+                            env_steps)
     return EpisodeBatch(
         torch.stack(obs_l), torch.stack(mask_l), torch.stack(rew_l),
-        {k: torch.stack([e[k] for e in extras_l]) for k in extras_l[0]}, returns, successes, lengths,
+        {k: torch.stack([e[k] for e in extras_l]) for k in extras_l[0]}, returns, successes, lengths, env_steps,
     )
 
 
 def evaluate(env: ChunkVecEnv, normalizer: Normalizer, act_fn: Callable[[torch.Tensor], torch.Tensor],
-             state_ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Returns and successes of one episode from each state id, in batches of env.num_envs."""
-    rets, succ = [], []
+             state_ids: np.ndarray, end_on_success: bool = False) -> tuple[np.ndarray, np.ndarray, int]:
+    """Returns and successes of one episode from each state id, in batches of env.num_envs, and the env
+    steps the evaluation took. end_on_success: episodes end at their first success (success rates
+    are unchanged: success is 'at any step', and every env samples the same noise either way)."""
+    rets, succ, steps = [], [], 0
     for start in range(0, len(state_ids), env.num_envs):
         ids = state_ids[start:start + env.num_envs]
         ids = np.resize(ids, env.num_envs)  # a last partial batch is padded by repeating its ids
-        b = collect_episodes(env, normalizer, lambda o: (act_fn(o), {}), ids, keep=False)
+        b = collect_episodes(env, normalizer, lambda o: (act_fn(o), {}), ids, keep=False,
+                             end_on_success=end_on_success)
         k = min(env.num_envs, len(state_ids) - start)
         rets.append(b.returns[:k]), succ.append(b.successes[:k])
-    return np.concatenate(rets), np.concatenate(succ)
+        steps += int(b.env_steps[:k].sum())
+    return np.concatenate(rets), np.concatenate(succ), steps

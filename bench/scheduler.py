@@ -5,11 +5,14 @@ the trials in flight, and a rerun of the same command resumes."""
 from __future__ import annotations
 
 import os
+import signal
 import subprocess
+import threading
 import time
 from dataclasses import dataclass, replace
 from datetime import UTC, datetime
 from pathlib import Path
+from typing import Any
 
 from bench import results as res
 from bench.errors import UserError
@@ -56,9 +59,9 @@ def _check_overrides_used(grid: list[TrialSpec], overrides: dict[str, str]) -> N
             close = difflib.get_close_matches(key, have, n=1)
             raise UserError(f"--set {key}: no selected method ({', '.join(sorted(methods))}) has this setting"
                             + (f"; did you mean {close[0]!r}?" if close else "; see `bench list --json`"))
-        if rest and head not in methods and head != "policy":
+        if rest and head not in methods and head not in ("policy", "budget"):
             raise UserError(f"--set {key}: {head!r} is not a selected method; prefix with one of "
-                            f"{', '.join(sorted(methods))} or 'policy'")
+                            f"{', '.join(sorted(methods))}, 'policy' or 'budget'")
         if rest and head in methods:
             mine = {f.name for f in fields(METHODS.get(head).Config)}
             if rest not in mine:
@@ -67,6 +70,35 @@ def _check_overrides_used(grid: list[TrialSpec], overrides: dict[str, str]) -> N
                 close = difflib.get_close_matches(rest, mine, n=1)
                 raise UserError(f"--set {key}: method {head!r} has no setting {rest!r}"
                                 + (f"; did you mean '{head}.{close[0]}'?" if close else "; see `bench list --json`"))
+
+
+class StopRequest:
+    """SIGINT / SIGTERM during a sweep: the first one asks the sweep to stop (no new trials, running
+    ones cancelled with their checkpoints kept, finished rows kept); a second one stops at once.
+    `interrupt_first`: the first signal also raises KeyboardInterrupt (serial sweeps run their
+    trial in this process, so stopping means interrupting it)."""
+
+    def __init__(self, interrupt_first: bool = False):
+        self.signum: int | None = None
+        self.interrupt_first = interrupt_first
+        self._saved: dict[int, Any] = {}
+
+    def _handle(self, signum, frame):
+        first = self.signum is None
+        self.signum = self.signum or signum
+        if not first or self.interrupt_first:
+            raise KeyboardInterrupt
+
+    def install(self) -> StopRequest:
+        if threading.current_thread() is threading.main_thread():  # signals only reach the main thread
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                self._saved[sig] = signal.signal(sig, self._handle)
+        return self
+
+    def restore(self) -> None:
+        for sig, handler in self._saved.items():
+            signal.signal(sig, handler)
+        self._saved.clear()
 
 
 @dataclass
@@ -99,13 +131,17 @@ def run_sweep(grid: list[TrialSpec], results_dir: Path, scheduler: str = "ray", 
         log(f"{len(grid)} trials: {len(grid) - len(todo)} already done, {len(todo)} to run "
             f"({scheduler}) -> {results_dir}")
         if not todo:
-            return {"total": len(grid), "ran": 0, "failed": 0}
+            return {"total": len(grid), "ran": 0, "failed": 0, "failed_trials": []}
         rev = git_revision()
         prog = Progress(len(todo), t0=time.time())
+
+        failed_trials: list[str] = []
 
         def on_result(result):
             nonlocal table
             ok = result["status"] == "ok"
+            if not ok:
+                failed_trials.append(result["spec"].label)
             prog.done += ok
             prog.failed += not ok
             prog.running = max(prog.running - 1, 0)
@@ -124,15 +160,24 @@ def run_sweep(grid: list[TrialSpec], results_dir: Path, scheduler: str = "ray", 
                 status += f", attempt {result['meta']['attempts']}"
             log(prog.line(result["spec"].label, status, secs))
 
-        if scheduler == "serial":
-            for spec in todo:
-                prog.running = 1
-                on_result(run_trial(spec, rev))
-        elif scheduler == "ray":
-            _run_ray(todo, rev, workers, ray_address, gpus_per_trial, on_result, prog)
-        else:
+        if scheduler not in ("serial", "ray"):
             raise UserError(f"unknown scheduler {scheduler!r}; accepted: ray, serial")
-        return {"total": len(grid), "ran": len(todo), "failed": prog.failed}
+        stop = StopRequest(interrupt_first=scheduler == "serial")
+        try:
+            if scheduler == "serial":
+                stop.install()
+                for spec in todo:
+                    prog.running = 1
+                    on_result(run_trial(spec, rev))
+            else:
+                _run_ray(todo, rev, workers, ray_address, gpus_per_trial, on_result, prog, stop)
+        except KeyboardInterrupt:
+            stop.signum = stop.signum or signal.SIGINT
+        finally:
+            stop.restore()
+        return {"total": len(grid), "ran": prog.done + prog.failed, "failed": prog.failed,
+                "failed_trials": failed_trials, "stopped_by": stop.signum,
+                "not_run": len(todo) - prog.done - prog.failed}
 
 
 def _probe_address(address: str, timeout: float = 3.0) -> None:
@@ -163,7 +208,7 @@ def _probe_address(address: str, timeout: float = 3.0) -> None:
                     "check the address or omit it to start a local instance")
 
 
-def _run_ray(todo, rev, workers, address, gpus, on_result, prog, max_retries: int = 2):
+def _run_ray(todo, rev, workers, address, gpus, on_result, prog, stop: StopRequest, max_retries: int = 2):
     os.environ.setdefault("RAY_AUTH_MODE", "disabled")
     os.environ.setdefault("RAY_DEDUP_LOGS", "0")
     try:
@@ -192,15 +237,23 @@ def _run_ray(todo, rev, workers, address, gpus, on_result, prog, max_retries: in
         # run_trial never raises: an exception here means the worker process or its node died; the
         # retry resumes from the trial's last checkpoint when the checkpoint directory is shared.
         remote = ray.remote(num_cpus=todo[0].threads, num_gpus=gpus, max_retries=0)(run_trial)
+        stop.install()  # after ray.init, which installs its own SIGTERM handler
         pending = {remote.remote(spec, rev): (spec, 1) for spec in todo}
         prog.running = min(len(todo), int(avail.get("CPU", 1)))
         while pending:
-            ready, _ = ray.wait(list(pending), num_returns=1)
+            # a short timeout: the driver wakes to notice a stop request within a second
+            ready, _ = ray.wait(list(pending), num_returns=1, timeout=0.5)
+            if stop.signum is not None and not ready:
+                for ref in pending:  # running trials stop here; their last checkpoints stay on disk
+                    ray.cancel(ref, force=True)
+                return
             for ref in ready:
                 spec, attempt = pending.pop(ref)
                 try:
                     result = ray.get(ref)
                 except Exception as exc:
+                    if stop.signum is not None:  # stopping (a terminal's Ctrl-C also reaches the workers)
+                        continue
                     if attempt <= max_retries:
                         pending[remote.remote(spec, rev)] = (spec, attempt + 1)
                         continue

@@ -17,7 +17,7 @@ import numpy as np
 import torch
 
 import bench
-from bench.config import Budget, apply_overrides, get_budget, stable_hash
+from bench.config import Budget, apply_overrides, customize_budget, get_budget, stable_hash
 from bench.data import Normalizer
 from bench.errors import UserError
 from bench.pretrain import PolicySettings, build_policy, pretrain
@@ -25,9 +25,9 @@ from bench.registry import METHODS, SUITES
 from bench.rollout import Counters, evaluate
 from bench.seeding import derive_seed, seed_everything
 from methods.base import TrialContext
-from suites.base import ObsHistory, stacked_spec
+from suites.base import ObsHistory, stacked_spec, state_from_tensors, state_to_tensors
 
-TIMING_COLUMNS = ("wall_s", "finished_at")  # the only columns that differ between identical runs
+TIMING_COLUMNS = ("wall_s", "eval_s", "finished_at")  # the only columns that differ between identical runs
 VOLATILE_COLUMNS = TIMING_COLUMNS + ("attempts",)  # ... and between runs where Ray lost a worker
 
 
@@ -49,10 +49,12 @@ class TrialSpec:
 
 
 def split_overrides(overrides: dict[str, str], method: str) -> tuple[dict[str, str], dict[str, str]]:
-    """-> (method overrides, policy overrides) that apply to `method`."""
+    """-> (method overrides, policy overrides) that apply to `method` (budget.* items: budget_overrides)."""
     mine, pol = {}, {}
     for k, v in overrides.items():
         head, _, rest = k.partition(".")
+        if head == "budget" and rest:
+            continue
         if head == "policy" and rest:
             pol[rest] = v
         elif rest and head == method:
@@ -60,6 +62,12 @@ def split_overrides(overrides: dict[str, str], method: str) -> tuple[dict[str, s
         elif not rest:
             mine[k] = v
     return mine, pol
+
+
+def resolve_budget(suite, name: str, overrides: dict[str, str]) -> Budget:
+    """The named budget as the suite scales it, then the `--set budget.FIELD=VALUE` items."""
+    over = {k.partition(".")[2]: v for k, v in overrides.items() if k.startswith("budget.")}
+    return customize_budget(suite.budget(get_budget(name)), over)
 
 
 def resolve_config(method_cls, suite, budget: Budget, overrides: dict[str, str], strict: bool = False):
@@ -140,9 +148,11 @@ def run_trial(spec: TrialSpec, git_rev: str = "") -> dict[str, Any]:
 def trial_config(spec: TrialSpec):
     suite = SUITES.get(spec.suite)()
     method_cls = METHODS.get(spec.method)
-    budget = suite.budget(get_budget(spec.budget))
+    budget = resolve_budget(suite, spec.budget, dict(spec.overrides))
     m_over, p_over = split_overrides(dict(spec.overrides), spec.method)
     cfg = resolve_config(method_cls, suite, budget, m_over)
+    if getattr(cfg, "init", "pretrained") == "scratch":
+        p_over = {**method_cls.scratch_policy, **p_over}
     settings = policy_settings(suite, spec.task, p_over)
     return suite, method_cls, budget, cfg, settings
 
@@ -177,6 +187,8 @@ def _build(spec: TrialSpec):
                        derive_seed(spec.suite, spec.task, spec.seed, "groups"), not from_scratch,
                        env_seed=derive_seed(spec.suite, spec.task, spec.seed, "env"))
     ctx.raw_spec = raw_spec
+    ctx.pretrain_seed = derive_seed(spec.suite, spec.task, spec.seed, "pretrain")
+    ctx.pretrain_holdout = settings.pretrain.holdout
     policy.to_device(device)  # before the method copies it (frozen copies land on the device too)
     method = method_cls(cfg, ctx)
     move_nets(method, device)  # critics and anything else the method built
@@ -217,8 +229,11 @@ def _run(spec: TrialSpec, t0: float):
         eval_gen.manual_seed(derive_seed(spec.suite, spec.task, spec.seed, "eval-noise"))
         saved = ctx.generator
         ctx.generator = eval_gen
+        te = time.perf_counter()
         with torch.inference_mode():
-            rets, succ = evaluate(eval_env, normalizer, lambda o: method.act(o, env_spec.eval_deterministic), eval_ids)
+            act = lambda o: method.act(o, env_spec.eval_deterministic)  # noqa: E731
+            rets, succ, eval_steps = evaluate(eval_env, normalizer, act, eval_ids,
+                                              end_on_success=env_spec.score == "success")
         ctx.generator = saved
         nfe_eval += policy.nfe - nfe_before
         norm = suite.normalized_score(spec.task, rets, succ)
@@ -227,22 +242,25 @@ def _run(spec: TrialSpec, t0: float):
             "wall_s": time.perf_counter() - t0, "nfe": policy.nfe - nfe_eval, "grad_steps": counters.grad_steps,
             "episodes_seen": counters.episodes, "return_mean": float(rets.mean()), "return_std": float(rets.std()),
             "success_rate": float(succ.mean()), "normalized_score": float(norm.mean()),
-            "eval_episodes": len(rets), "metrics": {k: float(v) for k, v in metrics.items()},
+            "eval_episodes": len(rets), "eval_sampler": method.eval_sampler, "eval_env_steps": eval_steps,
+            "eval_s": time.perf_counter() - te,
+            "metrics": {k: float(v) for k, v in metrics.items()},
         })
 
     ckpt = checkpoint_path(spec, chash)
     saved = load_checkpoint(ckpt, method, ctx) if ckpt else None
+    resume_exact = True
     if saved is None:
         evaluate_now(0, {})
         next_eval, iteration = budget.eval_every, 0
-        ctx.begin_segment(0)
+        ctx.begin_segment(0)  # fresh seeded episodes; from here on they run to their natural end
         if ckpt:
             save_checkpoint(ckpt, method, ctx, records, next_eval, iteration, nfe_eval, time.perf_counter() - t0)
     else:
         records, next_eval, iteration, nfe_eval = saved["records"], saved["next_eval"], saved["iteration"], \
             saved["nfe_eval"]
         t0 = time.perf_counter() - saved["wall_s"]
-        ctx.begin_segment(len(records) - 1)
+        resume_exact = ctx.restore_training_state(state_from_tensors(saved.get("training")), len(records) - 1)
     while counters.env_steps < budget.env_steps:
         metrics = method.train_iteration()
         iteration += 1
@@ -253,12 +271,12 @@ def _run(spec: TrialSpec, t0: float):
             evaluate_now(iteration, metrics)
             while next_eval <= counters.env_steps:
                 next_eval += budget.eval_every
-            ctx.begin_segment(len(records) - 1)
             if ckpt:
                 save_checkpoint(ckpt, method, ctx, records, next_eval, iteration, nfe_eval, time.perf_counter() - t0)
     env.close(), eval_env.close()
     meta = {"config_hash": chash, "config": asdict(cfg), "policy_settings": settings.as_key(),
-            "pretrain": pre_info, "eval_rule": suite.eval_rule, "budget_spec": asdict(budget)}
+            "pretrain": pre_info, "eval_rule": suite.eval_rule, "budget_spec": asdict(budget),
+            "resume_exact": resume_exact}
     return records, meta, (None if saved is None else saved["counters"]["env_steps"])
 
 
@@ -274,25 +292,39 @@ def save_checkpoint(path: Path, method, ctx, records, next_eval, iteration, nfe_
     state = {"method": method.state_dict(), "generator": ctx.generator.get_state(),
              "counters": dict(vars(ctx.counters)), "records": records, "next_eval": next_eval,
              "iteration": iteration, "nfe_eval": nfe_eval, "wall_s": wall_s, "nfe": ctx.policy.nfe,
-             "rng": (torch.get_rng_state(), np.random.get_state(), random.getstate())}
+             "rng": (torch.get_rng_state(), state_to_tensors(np.random.get_state()), random.getstate()),
+             "training": state_to_tensors(ctx.training_state())}
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    torch.save(state, tmp)
+    torch.save(_python_scalars(state), tmp)
     os.replace(tmp, path)
+
+
+def _python_scalars(obj: Any) -> Any:
+    """numpy scalars -> Python numbers, recursively: a checkpoint holds only what torch.load(weights_only=True)
+    reads (tensors, Python containers and scalars)."""
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, dict):
+        return {k: _python_scalars(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return type(obj)(_python_scalars(v) for v in obj)
+    return obj
 
 
 def load_checkpoint(path: Path, method, ctx) -> dict | None:
     if not path.exists():
         return None
     try:
-        state = torch.load(path, weights_only=False, map_location="cpu")
-    except Exception:  # a checkpoint torn by a crash is ignored: the trial restarts from scratch
+        state = torch.load(path, weights_only=True, map_location="cpu")  # never unpickles objects
+    except Exception:  # a checkpoint torn by a crash (or tampered with) is ignored: the trial restarts
         return None
     method.load_state_dict(state["method"])
     ctx.generator.set_state(state["generator"])
     vars(ctx.counters).update(state["counters"])
     ctx.policy.nfe = state["nfe"]
-    torch.set_rng_state(state["rng"][0]), np.random.set_state(state["rng"][1]), random.setstate(state["rng"][2])
+    torch.set_rng_state(state["rng"][0]), np.random.set_state(state_from_tensors(state["rng"][1]))
+    random.setstate(state["rng"][2])
     return state
 
 
@@ -302,7 +334,7 @@ def validate_spec(spec: TrialSpec) -> None:
     suite.resolve_tasks(spec.task)
     m_over, p_over = split_overrides(dict(spec.overrides), spec.method)
     method_cls = METHODS.get(spec.method)
-    resolve_config(method_cls, suite, suite.budget(get_budget(spec.budget)), m_over)
+    resolve_config(method_cls, suite, resolve_budget(suite, spec.budget, dict(spec.overrides)), m_over)
     policy_settings(suite, spec.task, p_over)
     if method_cls.needs_group_resets and not getattr(suite, "supports_group_resets", True):
         raise UserError(f"method {spec.method!r} needs identical-state group resets, which suite {spec.suite!r} lacks")

@@ -50,19 +50,44 @@ class TrialContext:
     env_seed: int = 0
     raw_spec: EnvSpec | None = None  # the suite env's own spec (spec above is policy-facing: To stacked)
     collectors: list[StepCollector] = field(default_factory=list)
+    pretrain_seed: int = 0  # the seed behaviour cloning split and fitted the demos with
+    pretrain_holdout: float = 0.1  # fraction of demo episodes behaviour cloning held out
 
     def step_collector(self) -> StepCollector:
-        col = StepCollector(self.env, self.normalizer, self.counters)
+        """A continuing-rollout collector over the training env; its collections stop at the budget."""
+        col = StepCollector(self.env, self.normalizer, self.counters, self.steps_left)
         self.collectors.append(col)
         return col
 
+    def steps_left(self) -> int:
+        """Env steps left in the trial's budget: rollouts take no more than it takes to reach it."""
+        return max(0, self.budget.env_steps - self.counters.env_steps)
+
     def begin_segment(self, k: int) -> None:
-        """Training is cut into segments at evaluation points: each starts fresh episodes from an
-        RNG seeded by (env seed, k). A trial resumed from the checkpoint taken at a segment boundary
-        therefore continues exactly as the uninterrupted trial does."""
+        """Start fresh episodes in every training env from an RNG seeded by (env seed, k). Called once
+        when fine-tuning starts (k = 0); afterwards training episodes run to their natural end across
+        evaluation points. A resumed trial whose env cannot snapshot restarts here (k = its last
+        evaluation index) and is recorded as resume_exact = False."""
         self.env.reseed(derive_seed(self.env_seed, "segment", k))
         for col in self.collectors:
             col.restart()
+
+    def training_state(self) -> dict[str, Any]:
+        """What continues across a checkpoint besides the method: the training env's snapshot (None
+        when it cannot snapshot) and each collector's running episodes."""
+        return {"env": self.env.get_state(), "collectors": [col.get_state() for col in self.collectors]}
+
+    def restore_training_state(self, state: dict[str, Any] | None, k: int) -> bool:
+        """Restore training_state(); -> whether the resume is exact. Without an env snapshot, episodes
+        restart (begin_segment(k)): exact only for methods without continuing rollouts (group methods
+        reset every env to given states each iteration)."""
+        if state is not None and state["env"] is not None:
+            self.env.set_state(state["env"])
+            for col, st in zip(self.collectors, state["collectors"], strict=True):
+                col.set_state(st)
+            return True
+        self.begin_segment(k)
+        return not self.collectors
 
     def next_group_states(self, n_groups: int, group_size: int, iteration: int) -> np.ndarray:
         """(n_groups * group_size,) state ids: G consecutive envs share one initial state."""
@@ -76,6 +101,10 @@ class Method:
     policy: ClassVar[str] = "diffusion"
     presets: ClassVar[dict[str, dict[str, Any]]] = {}
     needs_group_resets: ClassVar[bool] = False
+    # the sampler the harness evaluates this method's policy with (recorded in every row, `bench list`)
+    eval_sampler: ClassVar[str] = "ddpm"
+    # policy settings (e.g. network sizes) for `init=scratch`, applied before the user's policy.* overrides
+    scratch_policy: ClassVar[dict[str, Any]] = {}
 
     def __init__(self, cfg: Any, ctx: TrialContext):
         self.cfg, self.ctx = cfg, ctx
@@ -83,6 +112,12 @@ class Method:
     @staticmethod
     def n_envs(cfg: Any) -> int:
         return cfg.n_envs
+
+    @classmethod
+    def env_steps_per_iteration(cls, cfg: Any, spec: EnvSpec) -> int:
+        """Env steps one iteration collects: n_envs x n_steps chunk steps x act_steps (continuing
+        rollouts). Used to plan budgets (`bench run --dry-run`, `bench list`)."""
+        return cls.n_envs(cfg) * cfg.n_steps * spec.act_steps
 
     def train_iteration(self) -> dict[str, float]:
         raise NotImplementedError
@@ -130,3 +165,13 @@ class GroupMethod(Method):
     @staticmethod
     def n_envs(cfg: Any) -> int:
         return cfg.n_groups * cfg.group_size
+
+    @classmethod
+    def env_steps_per_iteration(cls, cfg: Any, spec: EnvSpec) -> int:
+        """At most n_groups x G whole episodes (fewer steps where episodes end before the time limit)."""
+        return cls.n_envs(cfg) * spec.max_episode_steps
+
+    def planned_iterations(self) -> int:
+        """Iterations the budget allows if every episode runs to its time limit (a lower bound)."""
+        per_iteration = self.env_steps_per_iteration(self.cfg, self.ctx.spec)
+        return max(1, -(-self.ctx.budget.env_steps // per_iteration))

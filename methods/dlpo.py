@@ -32,7 +32,7 @@ import torch
 from bench.groups import group_rollout
 from bench.policies.diffusion import SamplerConfig
 from bench.ppo import chain_step_loss, mean_stats, minibatches, optimizer_step
-from bench.pretrain import demo_tensors, get_demos
+from bench.pretrain import demo_tensors, get_demos, split_demos
 from bench.registry import register_method
 from methods.base import GroupMethod
 
@@ -84,11 +84,14 @@ class DLPO(GroupMethod):
         self.iteration = 0
 
     def load_demos(self) -> tuple[torch.Tensor, torch.Tensor]:
-        """The trial's demonstrations (the cached pretraining set), chunked and normalized exactly as
-        pretraining does (`bench.pretrain.demo_tensors`, the policy-facing spec: its horizon and
-        observation history): obs (N, obs_dim), chunks (N, Ta, Da)."""
-        episodes, _ = get_demos(self.ctx.suite, self.ctx.task, self.ctx.budget.demo_episodes)
-        return demo_tensors(episodes, self.ctx.spec, self.ctx.normalizer)
+        """The training part of the trial's demonstrations: the episodes behaviour cloning trained on
+        (its held-out episodes stay held out), chunked and normalized exactly as pretraining does
+        (`bench.pretrain.demo_tensors`, the policy-facing spec: its horizon and observation history):
+        obs (N, obs_dim), chunks (N, Ta, Da)."""
+        ctx = self.ctx
+        episodes, _ = get_demos(ctx.suite, ctx.task, ctx.budget.demo_episodes)
+        train, _ = split_demos(episodes, ctx.pretrain_holdout, ctx.pretrain_seed)
+        return demo_tensors(train, ctx.spec, ctx.normalizer)
 
     # --- loss pieces ------------------------------------------------------------------------
     def demo_loss(self, generator: torch.Generator) -> torch.Tensor:
@@ -148,7 +151,8 @@ class DLPO(GroupMethod):
         batch = group_rollout(self.ctx, policy_fn, cfg.n_groups, cfg.group_size, self.iteration, cfg.score,
                               adv_mode, cfg.adv_clip)
         if cfg.adv_norm == "batch":
-            batch.advantages = batch_advantages(batch.scores, cfg.adv_clip)
+            adv = batch_advantages(batch.scores, cfg.adv_clip)  # (n_active, G): groups that ran
+            batch.advantages = np.concatenate([adv, np.zeros((len(batch.advantages) - len(adv), adv.shape[1]))])
         nfe_rollout = self.actor.nfe - nfe0
         self.iteration += 1
 
@@ -162,7 +166,8 @@ class DLPO(GroupMethod):
         if len(obs):
             for p in minibatches(len(obs) * S, cfg.batch_size, cfg.update_epochs, self.ctx.generator):
                 e, j = p // S, p % S
-                loss, st = self.loss(obs[e], chain[e, j], chain[e, j + 1], j, old_logp[e, j], adv[e], chain[e, -1])
+                loss, st = self.loss(obs[e], chain[e, j], chain[e, j + 1], j, old_logp[e, j], adv[e],
+                                     chain[e, -1].clamp(-1, 1))
                 optimizer_step(loss, [self.opt], self.ctx.counters, self.actor.net.parameters(), cfg.max_grad_norm)
                 stats.append(st)
         return {**batch.metrics(), **mean_stats(stats), "nfe_rollout": float(nfe_rollout),

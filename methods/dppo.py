@@ -68,7 +68,7 @@ class DPPO(Method):
     policy = "diffusion"
     presets = {
         "manipulation": {"n_envs": 50, "gamma": 0.999, "batch_size": 7_500, "update_epochs": 10,
-                         "actor_lr": 1e-5, "clip_base": 0.001, "clip": 0.01, "critic_warmup_iters": 2},
+                         "clip_base": 0.001, "clip": 0.01, "critic_warmup_iters": 2},
     }
 
     def __init__(self, cfg: DPPOConfig, ctx):
@@ -85,7 +85,7 @@ class DPPO(Method):
         self.actor_opt = torch.optim.Adam(self.actor.net.parameters(), lr=cfg.actor_lr)
         self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.critic_lr)
         self.collector = ctx.step_collector()
-        self.scaler = RunningReturnStd(cfg.n_envs, cfg.gamma) if cfg.reward_scaling else None
+        self.scaler = RunningReturnStd(cfg.n_envs) if cfg.reward_scaling else None
         self.clips = clip_schedule(Kp, cfg.clip_base, cfg.clip, cfg.clip_rate)
         self.discount = denoise_discount(Kp, cfg.gamma_denoise)
         self.iteration = 0

@@ -9,6 +9,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Literal
 
+import numpy as np
 import torch
 
 from bench.advantage import RunningReturnStd
@@ -20,7 +21,7 @@ from methods.base import Method
 
 @dataclass(frozen=True)
 class GaussianPPOConfig:
-    init: Literal["pretrained", "scratch"] = "pretrained"  # scratch: no BC, CleanRL-like defaults
+    init: Literal["pretrained", "scratch"] = "pretrained"  # scratch: no BC, a standard PPO (see presets)
     n_envs: int = 40  # DPPO gym fine-tuning
     n_steps: int = 500  # chunk steps per env per iteration
     update_epochs: int = 5
@@ -30,41 +31,56 @@ class GaussianPPOConfig:
     gamma: float = 0.99  # per chunk step
     gae_lambda: float = 0.95
     clip: float = 0.01  # matches the mean-over-elements log-prob
+    logprob_reduce: Literal["mean", "sum"] = "mean"  # mean, clamped to [-5, 2] (DPPO); sum (standard PPO)
+    noise_clip: float | None = 3.0  # sampling noise clamped to +-3 std (DPPO's randn_clip_value)
     vf_coef: float = 0.5
     ent_coef: float = 0.0
     target_kl: float | None = 1.0
     max_grad_norm: float | None = None
+    grad_clip_scope: Literal["actor", "all"] = "actor"  # which parameters max_grad_norm clips
+    critic_warmup_iters: int = 0  # iterations that update only the critic
     std_init: float = 0.1  # fine-tuning std, state independent, learnable, clamped to [std_min, std_max]
     std_min: float = 0.01
     std_max: float = 0.2
     reward_scaling: bool = True  # divide rewards by a running std of the discounted return
     critic_dims: tuple[int, ...] = (256, 256, 256)
+    critic_activation: str = "mish"
 
 
 @register_method("gaussian_ppo")
 class GaussianPPO(Method):
     Config = GaussianPPOConfig
+    eval_sampler = "gaussian-mean"
     policy = "gaussian"
     presets = {
-        "manipulation": {"gamma": 0.999, "n_envs": 50, "batch_size": 10_000, "update_epochs": 10},
-        "init:scratch": {"clip": 0.2, "std_init": 0.5, "std_max": 1.0, "actor_lr": 3e-4, "critic_lr": 3e-4,
-                         "update_epochs": 10, "target_kl": None},
+        "manipulation": {"gamma": 0.999, "n_envs": 50, "batch_size": 7_500, "update_epochs": 10,
+                         "critic_warmup_iters": 2},
+        # a standard PPO (SB3 / CleanRL defaults): joint log-density, unsquashed mean, std 1, 64x64 tanh
+        # networks (policy side: scratch_policy), lr 3e-4, clip 0.2, grad-norm clip 0.5 over all parameters
+        "init:scratch": {"clip": 0.2, "logprob_reduce": "sum", "noise_clip": None, "std_init": 1.0,
+                         "std_min": 1e-6, "std_max": 1e6, "actor_lr": 3e-4, "critic_lr": 3e-4,
+                         "update_epochs": 10, "target_kl": None, "max_grad_norm": 0.5, "grad_clip_scope": "all",
+                         "critic_dims": (64, 64), "critic_activation": "tanh"},
     }
+    scratch_policy = {"actor_dims": (64, 64), "actor_activation": "tanh", "squash": False}
 
     def __init__(self, cfg: GaussianPPOConfig, ctx):
         super().__init__(cfg, ctx)
         self.actor = ctx.policy
         self.actor.set_std_range(cfg.std_init, cfg.std_min, cfg.std_max)
-        self.critic = Critic(ctx.spec.obs_dim, cfg.critic_dims)
+        self.critic = Critic(ctx.spec.obs_dim, cfg.critic_dims, cfg.critic_activation)
         # one Adam, two parameter groups: the same update as two optimizers, one call per step
         self.actor_params = list(self.actor.parameters())
+        self.clip_params = self.actor_params + (list(self.critic.parameters()) if cfg.grad_clip_scope == "all" else [])
         self.opt = torch.optim.Adam([{"params": self.actor_params, "lr": cfg.actor_lr},
                                      {"params": self.critic.parameters(), "lr": cfg.critic_lr}], foreach=True)
         self.collector = ctx.step_collector()
-        self.scaler = RunningReturnStd(cfg.n_envs, cfg.gamma) if cfg.reward_scaling else None
+        self.scaler = RunningReturnStd(cfg.n_envs) if cfg.reward_scaling else None
+        self.iteration = 0
 
     def _rollout_step(self, obs):
-        actions, logp = self.actor.sample(obs, self.ctx.generator)
+        actions, logp = self.actor.sample(obs, self.ctx.generator, noise_clip=self.cfg.noise_clip,
+                                          reduce=self.cfg.logprob_reduce)
         return actions, {"actions": actions, "logprob": logp}
 
     def train_iteration(self):
@@ -73,18 +89,27 @@ class GaussianPPO(Method):
         adv, ret, _ = gae_targets(batch, self.critic, cfg.gamma, cfg.gae_lambda, self.scaler)
         obs, actions = batch.obs.flatten(0, 1), batch.extras["actions"].flatten(0, 1)
         old_logp, adv, ret = batch.extras["logprob"].flatten(), adv.flatten(), ret.flatten()
+        warmup = self.iteration < cfg.critic_warmup_iters
+        self.iteration += 1
 
         stats = []
         for i in minibatches(len(obs), cfg.batch_size, cfg.update_epochs, self.ctx.generator):
-            new_logp = self.actor.logprob(self.actor.mean(obs[i]), actions[i])
-            pg, kl, clipfrac = clipped_policy_loss(new_logp, old_logp[i], normalize(adv[i]), cfg.clip)
             v_loss = 0.5 * ((self.critic(obs[i]) - ret[i]) ** 2).mean()
-            loss = pg + cfg.vf_coef * v_loss
-            if cfg.ent_coef:
-                loss = loss - cfg.ent_coef * self.actor.entropy()
-            optimizer_step(loss, [self.opt], self.ctx.counters, self.actor_params, cfg.max_grad_norm)
+            if warmup:  # critic only: the actor's parameters get no gradient, so Adam skips them
+                loss, pg, kl, clipfrac = cfg.vf_coef * v_loss, *torch.zeros(3)
+            else:
+                new_logp = self.actor.logprob(self.actor.mean(obs[i]), actions[i], reduce=cfg.logprob_reduce)
+                pg, kl, clipfrac = clipped_policy_loss(new_logp, old_logp[i], normalize(adv[i]), cfg.clip)
+                loss = pg + cfg.vf_coef * v_loss
+                if cfg.ent_coef:
+                    loss = loss - cfg.ent_coef * self.actor.entropy()
+            optimizer_step(loss, [self.opt], self.ctx.counters, self.clip_params, cfg.max_grad_norm)
             stats.append({"pg_loss": pg.item(), "v_loss": v_loss.item(), "approx_kl": kl.item(),
                           "clipfrac": clipfrac.item()})
             if cfg.target_kl is not None and kl.item() > cfg.target_kl:
                 break
-        return {**mean_stats(stats), "std": self.actor.std().mean().item()}
+        out = {**mean_stats(stats), "std": self.actor.std().mean().item()}
+        if batch.episode_returns:  # training episodes that ended in this batch (exploration noise included)
+            out.update(train_return=float(np.mean(batch.episode_returns)),
+                       train_success=float(np.mean(batch.episode_successes)))
+        return out

@@ -3,7 +3,8 @@
 No critic. Each iteration: n_groups initial states x G episodes with a stochastic sampler; each
 episode's score is normalized within its group; the advantage is broadcast to every env step and
 every trained denoising step of that episode; PPO clip per step, averaged over trained steps, plus
-beta x the closed-form KL to the frozen pretrained denoiser.
+beta x the closed-form KL to the frozen pretrained denoiser. As Flow-GRPO and DanceGRPO, the last
+denoising step (std ~0 before the floor) is never trained.
 Our adaptation: an "image" is an episode; chunks of one episode share its advantage.
 """
 
@@ -35,7 +36,9 @@ class GRPOConfig:
     clip: float = 0.01  # matches the mean reduction of log-probs (use ~0.2 with "sum")
     logprob_reduce: Literal["mean", "sum"] = "mean"
     timestep_fraction: float = 1.0  # random subset of stochastic steps trained per sample (DanceGRPO: 0.6)
-    beta: float = 0.01  # KL to the pretrained reference (Flow-GRPO 0.01-0.04); 0 disables it
+    beta: float = 0.01  # KL weight (Flow-GRPO 0.01-0.04); 0 disables it
+    kl_to: Literal["reference", "old"] = "reference"  # KL to the frozen pretrained policy, or to the rollout policy
+    init_same_noise: bool = False  # group members share each chunk's initial noise x_K
     actor_lr: float = 1e-4
     update_epochs: int = 2
     batch_size: int = 4096  # (env step, denoising step) pairs per minibatch
@@ -51,7 +54,7 @@ class GRPO(GroupMethod):
     def __init__(self, cfg, ctx):
         super().__init__(cfg, ctx)
         self.actor = ctx.policy
-        self.reference = self.actor.frozen_copy() if cfg.beta > 0 else None
+        self.reference = self.actor.frozen_copy() if cfg.beta > 0 and cfg.kl_to == "reference" else None
         self.sampler = SamplerConfig(cfg.sampler, cfg.sampler_steps, cfg.eta, cfg.min_sampling_std,
                                      cfg.min_logprob_std, logprob_reduce=cfg.logprob_reduce)
         self.opt = torch.optim.Adam(self.actor.net.parameters(), lr=cfg.actor_lr)
@@ -70,8 +73,12 @@ class GRPO(GroupMethod):
         nfe0 = self.actor.nfe
 
         def policy_fn(obs):
+            x_K = None
+            if cfg.init_same_noise:  # one x_K per group, repeated for its G members
+                base = torch.randn(len(obs) // cfg.group_size, *self.actor.shape, generator=self.ctx.generator)
+                x_K = base.repeat_interleave(cfg.group_size, 0)
             out = self.actor.sample(obs, self.sampler, generator=self.ctx.generator, stochastic_mask=mask,
-                                    timesteps=ts)
+                                    timesteps=ts, init_noise=x_K)
             return out.actions, {"actions": out.actions, "chain": out.chain, "logprob": out.logprob}
 
         batch = group_rollout(self.ctx, policy_fn, cfg.n_groups, cfg.group_size, self.iteration, cfg.score,
@@ -83,10 +90,10 @@ class GRPO(GroupMethod):
         keep = adv != 0  # zero-variance groups carry no signal
         obs, chain, old_logp, adv = obs[keep], chain[keep], old_logp[keep], adv[keep]
 
-        steps = np.flatnonzero(mask)
+        steps = np.flatnonzero(mask[:-1])  # the last step is never trained
         n_train = max(1, int(round(cfg.timestep_fraction * len(steps))))
         stats = []
-        if len(obs):
+        if len(obs) and len(steps):
             # pairs (sample, trained step); each sample gets its own random subset of steps
             sub = torch.stack([torch.randperm(len(steps), generator=self.ctx.generator)[:n_train]
                                for _ in range(len(obs))])
@@ -94,7 +101,8 @@ class GRPO(GroupMethod):
             for p in minibatches(js.numel(), cfg.batch_size, cfg.update_epochs, self.ctx.generator):
                 e, j = p // n_train, js.flatten()[p]
                 loss, st = chain_step_loss(self.actor, self.sampler, obs[e], chain[e, j], chain[e, j + 1], j,
-                                           old_logp[e, j], adv[e], cfg.clip, ts, self.reference, cfg.beta)
+                                           old_logp[e, j], adv[e], cfg.clip, ts, self.reference, cfg.beta,
+                                           cfg.kl_to)
                 optimizer_step(loss, [self.opt], self.ctx.counters, self.actor.net.parameters(), cfg.max_grad_norm)
                 stats.append(st)
         return {**batch.metrics(), **mean_stats(stats), "trained_steps": float(n_train),

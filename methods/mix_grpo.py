@@ -1,8 +1,13 @@
 """MixGRPO (Li et al. 2025): GRPO where only a sliding window of w consecutive denoising steps is
 stochastic (SDE) and trained; every other step is the deterministic ODE (DDIM eta = 0).
 
+As the reference training script: the window never covers the last denoising step, group members
+share the initial noise (`init_same_noise`), the KL term is to the rollout (old) policy with weight 0
+(`kl_coeff 0`), and the policy is evaluated with the deterministic ODE sampler it mostly runs.
 Window schedules: `progressive` (start advances by `window_stride` every `window_tau` iterations and
 rolls back to 0 past the end), `random` (seeded per iteration), `frozen` (fixed at `window_start`).
+`window_tau = None` scales the paper's schedule to the trial: the paper moves the window every 25 of
+its 300 training steps, so here every 1/12 of the trial's planned iterations.
 MixGRPO-Flash (`flash=true`): after the window, the remaining ODE steps are integrated with fewer,
 larger DDIM jumps (`flash_compress` of them). The paper uses 2nd-order DPM-Solver++ there; a DDIM
 jump is our variant.
@@ -16,6 +21,7 @@ from typing import Literal
 import numpy as np
 import torch
 
+from bench.policies.diffusion import SamplerConfig
 from bench.registry import register_method
 from bench.seeding import derive_seed
 from methods.grpo import GRPO, GRPOConfig
@@ -26,17 +32,24 @@ class MixGRPOConfig(GRPOConfig):
     sampler: Literal["ddim", "sde"] = "ddim"  # outside the window: DDIM eta = 0 (ODE)
     window_size: int = 4  # w (paper: 4 of 25 steps)
     window_stride: int = 1  # s
-    window_tau: int = 25  # iterations per window position (paper: 25)
+    window_tau: int | None = None  # iterations per window position; None: 1/12 of the trial (paper: 25 of 300)
+    beta: float = 0.0  # the reference script's kl_coeff
+    kl_to: Literal["reference", "old"] = "old"
+    init_same_noise: bool = True
     window_schedule: Literal["progressive", "random", "frozen"] = "progressive"
     window_start: int = 0  # for `frozen`
     flash: bool = False
     flash_compress: float = 0.4  # fraction of post-window steps kept (paper: 0.4)
 
 
+PAPER_TAU_FRACTION = 25 / 300  # the paper's window moves every 25 of its 300 training steps
+
+
 def window_start(schedule: str, iteration: int, n_steps: int, w: int, stride: int, tau: int, fixed: int,
                  seed: int) -> int:
-    """First stochastic sampler step of the window at `iteration`, in [0, n_steps - w]."""
-    n_pos = n_steps - w + 1
+    """First stochastic sampler step of the window at `iteration`, in [0, n_steps - 1 - w]: the window
+    lies within steps 0 .. n_steps - 2 (never the last one)."""
+    n_pos = n_steps - w
     if schedule == "progressive":
         return (iteration // tau) * stride % n_pos
     if schedule == "random":
@@ -60,19 +73,26 @@ def flash_timesteps(ts: torch.Tensor, end: int, compress: float) -> torch.Tensor
 @register_method("mix_grpo")
 class MixGRPO(GRPO):
     Config = MixGRPOConfig
+    eval_sampler = "ode"
 
     def __init__(self, cfg, ctx):
         super().__init__(cfg, ctx)
         S = len(self.actor.timesteps(self.sampler)) - 1
-        if not 1 <= cfg.window_size <= S:
-            raise ValueError(f"window_size must be in [1, {S}], got {cfg.window_size}")
+        if not 1 <= cfg.window_size <= S - 1:
+            raise ValueError(f"window_size must be in [1, {S - 1}] (never the last step), got {cfg.window_size}")
         self.window_seed = derive_seed(ctx.suite.name, ctx.task, ctx.seed, "mix-window")
+        self.tau = cfg.window_tau or max(1, round(PAPER_TAU_FRACTION * self.planned_iterations()))
+        self.eval_sampler_config = SamplerConfig("ode", cfg.sampler_steps)
+
+    def act(self, obs, deterministic=True):
+        """Evaluates the sampler it fine-tunes outside the window: the deterministic ODE over all steps."""
+        return self.actor.sample(obs, self.eval_sampler_config, train=False, generator=self.ctx.generator).actions
 
     def sampling_plan(self):
         cfg = self.cfg
         ts = self.actor.timesteps(self.sampler)
         S, w = len(ts) - 1, cfg.window_size
-        start = window_start(cfg.window_schedule, self.iteration, S, w, cfg.window_stride, cfg.window_tau,
+        start = window_start(cfg.window_schedule, self.iteration, S, w, cfg.window_stride, self.tau,
                              cfg.window_start, self.window_seed)
         if cfg.flash:
             ts = flash_timesteps(ts, start + w, cfg.flash_compress)

@@ -63,7 +63,7 @@ class NCDPO(Method):
     policy = "diffusion"
     presets = {
         "manipulation": {"n_envs": 50, "gamma": 0.999, "batch_size": 7_500, "update_epochs": 10,
-                         "actor_lr": 1e-5, "critic_warmup_iters": 2},
+                         "critic_warmup_iters": 2},
     }
 
     def __init__(self, cfg: NCDPOConfig, ctx):
@@ -78,7 +78,7 @@ class NCDPO(Method):
         self.actor_opt = torch.optim.Adam(self.actor.net.parameters(), lr=cfg.actor_lr)
         self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.critic_lr)
         self.collector = ctx.step_collector()
-        self.scaler = RunningReturnStd(cfg.n_envs, cfg.gamma) if cfg.reward_scaling else None
+        self.scaler = RunningReturnStd(cfg.n_envs) if cfg.reward_scaling else None
         self.iteration = 0
 
     # --- the noise-conditioned policy ------------------------------------------------------

@@ -62,6 +62,7 @@ def candidate_logits(pred, cands, alive, temperature: float, reduce: str):
 @register_method("neighbor_grpo")
 class NeighborGRPO(GroupMethod):
     Config = NeighborGRPOConfig
+    eval_sampler = "ode"
     policy = "diffusion"
     def __init__(self, cfg, ctx):
         super().__init__(cfg, ctx)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import importlib
 from abc import ABC, abstractmethod
+from collections.abc import Callable
 from contextlib import contextmanager
 from dataclasses import dataclass, replace
 from typing import Any, ClassVar, Literal
@@ -70,8 +71,48 @@ class ChunkVecEnv(ABC):
     def step_chunk(self, actions: np.ndarray) -> ChunkStep:
         """actions: (n_envs, act_steps, act_dim) in the env's own action units."""
 
+    def get_state(self) -> dict | None:
+        """A snapshot of everything that determines future step_chunk/reset(None) outputs: each
+        sub-env's simulator state, episode counters, goals, the RNG that draws fresh initial states.
+        Plain data only: numpy arrays, Python numbers/bools/str/None, and lists/tuples/dicts of them
+        (no objects; it is saved in a checkpoint loaded with torch.load(weights_only=True) after
+        `state_to_tensors`). None = this env cannot snapshot (the harness then restarts episodes)."""
+        return None
+
+    def set_state(self, state: dict) -> None:
+        """Restore a get_state() snapshot into an env built the same way (same suite, task, n_envs, seed)."""
+        raise NotImplementedError(f"{type(self).__name__} cannot restore a snapshot")
+
     def close(self) -> None:  # noqa: B027 - optional hook
         pass
+
+
+def state_to_tensors(obj: Any) -> Any:
+    """Checkpoint form of a get_state() snapshot: numpy arrays (and numpy scalars, as 0-d tensors)
+    -> torch tensors (copies), recursively through dicts/lists/tuples; other leaves are kept."""
+    import torch
+
+    if isinstance(obj, (np.ndarray, np.generic)):
+        arr = np.asarray(obj)  # a C-contiguous native-byte-order copy (np.ascontiguousarray makes 0-d 1-d)
+        return torch.from_numpy(np.array(arr, dtype=arr.dtype.newbyteorder("="), order="C", copy=True))
+    if isinstance(obj, dict):
+        return {k: state_to_tensors(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return type(obj)(state_to_tensors(v) for v in obj)
+    return obj
+
+
+def state_from_tensors(obj: Any) -> Any:
+    """Inverse of `state_to_tensors`: torch tensors -> numpy arrays (numpy scalars come back 0-d)."""
+    import torch
+
+    if isinstance(obj, torch.Tensor):
+        return obj.detach().cpu().numpy()
+    if isinstance(obj, dict):
+        return {k: state_from_tensors(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return type(obj)(state_from_tensors(v) for v in obj)
+    return obj
 
 
 def stacked_spec(spec: EnvSpec) -> EnvSpec:
@@ -110,17 +151,31 @@ class ObsHistory(ChunkVecEnv):
         res.obs = self.hist.reshape(self.num_envs, -1).copy()
         return res
 
+    def get_state(self):
+        inner = self.env.get_state()
+        return None if inner is None else {"env": inner, "hist": self.hist.copy()}  # hist (n, To, obs_dim)
+
+    def set_state(self, state):
+        self.env.set_state(state["env"])
+        self.hist = np.array(state["hist"], dtype=np.float64)
+
     def close(self):
         self.env.close()
 
 
 class GymChunkVecEnv(ChunkVecEnv):
     """ChunkVecEnv over a list of single gymnasium envs, stepped in-process (IPC costs more than it
-    saves on two cores). `reset_to(env, state_id)` puts one env into the identical state for an id."""
+    saves on two cores). `reset_to(env, state_id)` puts one env into the identical state for an id.
+    Snapshots need both suite hooks: `snapshot_fn(env) -> dict` (plain data, see suites.snapshot)
+    and `restore_fn(env, dict)`, which set_state calls on an env just reset with reset_to(env, 0),
+    so attributes an episode creates (and views into simulator memory) already exist."""
 
-    def __init__(self, envs: list[Any], spec: EnvSpec, seed: int, reset_to, success_fn=None):
+    def __init__(self, envs: list[Any], spec: EnvSpec, seed: int, reset_to, success_fn=None,
+                 snapshot_fn: Callable[[Any], dict] | None = None,
+                 restore_fn: Callable[[Any, dict], None] | None = None):
         self.envs, self.spec, self.num_envs = envs, spec, len(envs)
         self._reset_to, self._success_fn = reset_to, success_fn or (lambda info: bool(info.get("success", 0)))
+        self._snapshot_fn, self._restore_fn = snapshot_fn, restore_fn
         self._rng = np.random.default_rng(seed)
         self._t = np.zeros(self.num_envs, dtype=np.int64)
         self._obs = np.zeros((self.num_envs, spec.obs_dim))
@@ -160,6 +215,26 @@ class GymChunkVecEnv(ChunkVecEnv):
         out.obs[:] = self._obs
         return out
 
+    def get_state(self):
+        if self._snapshot_fn is None or self._restore_fn is None:
+            return None
+        return {"t": self._t.copy(), "obs": self._obs.copy(), "rng": self._rng.bit_generator.state,
+                "envs": [self._snapshot_fn(env) for env in self.envs]}  # t (n,), obs (n, obs_dim)
+
+    def set_state(self, state):
+        if self._restore_fn is None:
+            raise NotImplementedError("this suite gives GymChunkVecEnv no restore_fn")
+        if len(state["envs"]) != self.num_envs:
+            raise ValueError(f"snapshot of {len(state['envs'])} envs restored into {self.num_envs}")
+        from suites.snapshot import generator_from_state
+
+        for env, sub in zip(self.envs, state["envs"]):
+            self._reset_to(env, 0)
+            self._restore_fn(env, sub)
+        self._t[:] = state["t"]
+        self._obs[:] = state["obs"]
+        self._rng = generator_from_state(state["rng"])
+
     def close(self):
         for env in self.envs:
             env.close()
@@ -174,6 +249,7 @@ class Suite(ABC):
     family: ClassVar[str] = "toy"  # selects method presets: toy | locomotion | manipulation
     eval_rule: ClassVar[str] = ""  # one line stating the evaluation protocol, written into results
     requires: ClassVar[tuple[tuple[str, str], ...]] = ()  # (module to import, pip requirement) pairs
+    task_groups: ClassVar[dict[str, tuple[str, ...]]] = {}  # names --tasks accepts for several tasks
 
     def check_available(self) -> None:
         """Raise UserError naming the first missing optional dependency in `requires`, if any."""
@@ -201,9 +277,16 @@ class Suite(ABC):
         """Suite-wide policy architecture settings (shared by every method, part of the cache key)."""
         return {}
 
+    # Per budget name, the fields this suite sets (episode lengths differ: env steps, evaluation points and
+    # rollout sizes are chosen so that every method runs >= 10 iterations at quick, >= 50 at standard).
+    budget_overrides: ClassVar[dict[str, dict[str, Any]]] = {}
+
     def budget(self, budget: Budget) -> Budget:
-        """Scale a named budget for this suite (e.g. longer episodes need more env steps)."""
-        return budget
+        """The named budget as this suite runs it: `budget_overrides[budget.name]` applied (its
+        "rollout" entries update the rollout sizes). Subclasses may adjust further."""
+        over = dict(self.budget_overrides.get(budget.name, {}))
+        rollout = {**budget.rollout, **over.pop("rollout", {})}
+        return replace(budget, **over, rollout=rollout)
 
     def normalized_score(self, task: str, returns: np.ndarray, successes: np.ndarray) -> np.ndarray:
         spec = self.spec(task)
@@ -215,6 +298,7 @@ class Suite(ABC):
         if text is None:
             return list(self.default_tasks)
         names = list(self.tasks) if text == "all" else [t.strip() for t in text.split(",") if t.strip()]
+        names = [n for t in names for n in self.task_groups.get(t, (t,))]  # named groups, e.g. MT10
         if not names:
             raise UserError("empty task list; give task names separated by commas, or 'all'")
         for t in names:

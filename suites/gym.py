@@ -28,6 +28,7 @@ from bench.config import Budget, stable_hash
 from bench.data import Episode, cache_dir
 from bench.registry import register_suite
 from suites.base import EnvSpec, GymChunkVecEnv, Suite, preserved_global_rng
+from suites.snapshot import gym_mujoco_restore, gym_mujoco_snapshot
 
 
 @dataclass(frozen=True)
@@ -176,15 +177,25 @@ class GymSuite(Suite):
         r = ExpertRecipe(env_id, band, max_steps)
         return replace(r, band=(-np.inf, np.inf), max_steps=SMOKE_STEPS, ckpt_every=SMOKE_STEPS) if self.smoke else r
 
+    # 1,000-step episodes: a group iteration of 4 x 4 episodes is 16k env steps, so quick has 200k
+    budget_overrides = {
+        "quick": {"env_steps": 200_000, "eval_every": 40_000, "eval_episodes": 16,
+                  "rollout": {"n_envs": 16, "n_steps": 64, "n_groups": 4, "group_size": 4}},
+        "standard": {"eval_episodes": 50,
+                     "rollout": {"n_envs": 40, "n_steps": 100, "n_groups": 4, "group_size": 4}},
+    }
+
     def budget(self, budget: Budget) -> Budget:
         self.smoke = budget.name == "smoke"
+        budget = super().budget(budget)
         return replace(budget, demo_episodes=min(budget.demo_episodes, 10)) if self.smoke else budget
 
     def make_env(self, task, n_envs, seed):
         self.check_available()
         envs = [_make(TASKS[task][0]) for _ in range(n_envs)]
         return GymChunkVecEnv(envs, self.spec(task), seed, lambda env, s: env.reset(seed=s)[0],
-                              success_fn=lambda info: False)
+                              success_fn=lambda info: False, snapshot_fn=gym_mujoco_snapshot,
+                              restore_fn=gym_mujoco_restore)
 
     def demo_provenance(self, task):
         return {"expert": asdict(self.recipe(task)), "smoke_expert": self.smoke,

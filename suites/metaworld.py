@@ -22,6 +22,7 @@ from bench.config import Budget
 from bench.data import Episode
 from bench.registry import register_suite
 from suites.base import EnvSpec, GymChunkVecEnv, Suite, preserved_global_rng
+from suites.snapshot import gym_mujoco_restore, gym_mujoco_snapshot
 
 TASKS = (
     "assembly-v3", "basketball-v3", "bin-picking-v3", "box-close-v3", "button-press-topdown-v3",
@@ -70,7 +71,10 @@ def _make(task: str, seed: int):
 @register_suite("metaworld")
 class MetaWorldSuite(Suite):
     tasks = TASKS
-    default_tasks = MT10
+    # Tasks where the shared pretrained policy leaves room to improve (behaviour-cloned Gaussian success
+    # 0.25 and 0.50, see the README; reach, drawer-open and MT10's easy tasks start near 1.0).
+    default_tasks = ("pick-place-v3", "push-v3")
+    task_groups = {"MT10": MT10}
     family = "manipulation"
     eval_rule = ("one 500-step episode per fixed state id (MT1 train task id % 50); "
                  "success = info['success'] at any step")
@@ -83,9 +87,18 @@ class MetaWorldSuite(Suite):
         return EnvSpec(task, 39, 4, HORIZON, horizon_steps=4, act_steps=4, score="success",
                        obs_low=(-1.0,) * 39, obs_high=(1.0,) * 39)
 
+    # 500-step episodes; evaluations are one episode per goal (a multiple of 50 states, ids % 50 cover
+    # every goal once); a group iteration of 4 x 4 episodes is 8k env steps
+    budget_overrides = {
+        "quick": {"env_steps": 80_000, "eval_every": 16_000, "eval_episodes": 50,
+                  "rollout": {"n_envs": 16, "n_steps": 32, "n_groups": 4, "group_size": 4}},
+        "standard": {"eval_episodes": 100,
+                     "rollout": {"n_envs": 40, "n_steps": 100, "n_groups": 4, "group_size": 8}},
+    }
+
     def budget(self, budget: Budget) -> Budget:
         # DEMOS_PER_TASK demos under every budget; smoke also evaluates one batch of 10 envs only.
-        budget = replace(budget, demo_episodes=DEMOS_PER_TASK)
+        budget = replace(super().budget(budget), demo_episodes=DEMOS_PER_TASK)
         return replace(budget, eval_episodes=10) if budget.name == "smoke" else budget
 
     def make_env(self, task, n_envs, seed):
@@ -93,7 +106,8 @@ class MetaWorldSuite(Suite):
         seeds = np.random.default_rng(seed).integers(0, 2**31 - 1, n_envs)
         envs = [_make(task, int(s)) for s in seeds]
         tasks = _train_tasks(task)
-        return GymChunkVecEnv(envs, self.spec(task), seed, lambda env, s: reset_to(env, tasks, s))
+        return GymChunkVecEnv(envs, self.spec(task), seed, lambda env, s: reset_to(env, tasks, s),
+                              snapshot_fn=gym_mujoco_snapshot, restore_fn=gym_mujoco_restore)
 
     def demo_provenance(self, task):
         return {"expert": f"metaworld.policies.ENV_POLICY_MAP[{task!r}]", "action_noise_std": NOISE_STD,

@@ -27,6 +27,7 @@ from bench.config import Budget
 from bench.data import Episode
 from bench.registry import register_suite
 from suites.base import EnvSpec, GymChunkVecEnv, Suite, preserved_global_rng
+from suites.snapshot import mj_restore, mj_state, object_state, restore_object
 
 # task: (observation dim, horizon)
 TASKS = {"Lift": (60, 100), "Stack": (73, 200), "PickPlaceCan": (64, 200)}
@@ -37,6 +38,8 @@ SUCCESS_TAIL = 5
 # PickPlaceCan 62%, Stack 6%; with 20: 56%, 75%, 25%; with 30: 81%, 100%, 44%. Smoke uses 10, the rest 20.
 DEMOS_PER_TASK = 20
 GAIN, ROT_GAIN = 20.0, 2.0  # proportional gains: position error (m) -> action, axis-angle (rad) -> action
+# Snapshots walk robosuite's own objects, not its MuJoCo bindings (saved through mj_state instead).
+_WALK_INCLUDE, _WALK_EXCLUDE = ("robosuite.", "suites.robosuite"), ("robosuite.utils.binding_utils",)
 
 
 def _flat(obs: dict) -> np.ndarray:
@@ -68,6 +71,21 @@ class RobosuiteGym:
         self.raw, r, done, info = self.env.step(np.asarray(action, dtype=np.float64))
         info = {**info, "success": bool(self.env._check_success())}
         return _flat(self.raw), float(r), False, bool(done), info
+
+    def get_snapshot(self) -> dict:
+        """Plain-data snapshot: the MuJoCo state, and the plain attributes of this wrapper (`raw`),
+        the env (timestep, done, cur_time, rng, observation cache), its robots, controllers (goals,
+        references), gripper models (current_action), history buffers, placement sampler and
+        observables (sampling timers, last observed values)."""
+        sim = self.env.sim
+        return {"objects": object_state(self, _WALK_INCLUDE, _WALK_EXCLUDE),
+                "mj": mj_state(sim.model._model, sim.data._data)}
+
+    def set_snapshot(self, snap: dict) -> None:
+        """Inverse of get_snapshot into a wrapper built (and reset) the same way."""
+        sim = self.env.sim
+        restore_object(self, snap["objects"])
+        mj_restore(sim.model._model, sim.data._data, snap["mj"])
 
     def close(self):
         self.env.close()
@@ -156,9 +174,16 @@ class RobosuiteSuite(Suite):
         return EnvSpec(task, obs_dim, 7, horizon, horizon_steps=4, act_steps=4, score="success",
                        obs_low=(-1.0,) * obs_dim, obs_high=(1.0,) * obs_dim)
 
+    # 100/200-step episodes: a group iteration of 4 x 4 episodes is at most 3.2k env steps
+    budget_overrides = {
+        "quick": {"eval_episodes": 32, "rollout": {"n_envs": 16, "n_steps": 32, "n_groups": 4, "group_size": 4}},
+        "standard": {"eval_episodes": 50,
+                     "rollout": {"n_envs": 40, "n_steps": 100, "n_groups": 8, "group_size": 8}},
+    }
+
     def budget(self, budget: Budget) -> Budget:
         if budget.name != "smoke":
-            return replace(budget, demo_episodes=DEMOS_PER_TASK)
+            return replace(super().budget(budget), demo_episodes=DEMOS_PER_TASK)
         # Few envs (each costs a model compile) and one iteration of 4 envs x 16 chunks.
         rollout = {**budget.rollout, "n_envs": 4, "n_steps": 16, "n_groups": 2, "group_size": 2}
         return replace(budget, env_steps=256, eval_every=256, eval_episodes=4, demo_episodes=10, rollout=rollout)
@@ -167,7 +192,9 @@ class RobosuiteSuite(Suite):
         self.check_available()
         with _quiet():
             envs = [RobosuiteGym(task, TASKS[task][1]) for _ in range(n_envs)]
-        return GymChunkVecEnv(envs, self.spec(task), seed, lambda env, s: env.reset_to(s))
+        return GymChunkVecEnv(envs, self.spec(task), seed, lambda env, s: env.reset_to(s),
+                              snapshot_fn=lambda env: env.get_snapshot(),
+                              restore_fn=lambda env, snap: env.set_snapshot(snap))
 
     def demo_provenance(self, task):
         return {"expert": "scripted proportional end-effector controller", "gains": [GAIN, ROT_GAIN],

@@ -90,6 +90,17 @@ class ToyVecEnv(ChunkVecEnv):
         out.obs[:] = self.obs
         return out
 
+    def get_state(self):
+        """obs (n, obs_dim): position/context and goal; t (n,): steps into the episode; the RNG."""
+        return {"obs": self.obs.copy(), "t": self.t.copy(), "rng": self._rng.bit_generator.state}
+
+    def set_state(self, state):
+        from suites.snapshot import generator_from_state
+
+        self.obs = np.array(state["obs"], dtype=np.float64).reshape(self.num_envs, self.spec.obs_dim)
+        self.t = np.array(state["t"], dtype=np.int64).reshape(self.num_envs)
+        self._rng = generator_from_state(state["rng"])
+
 
 def _expert_actions(task: str, obs: np.ndarray, routes: np.ndarray, rng) -> np.ndarray:
     """Scripted mediocre expert: obs (n, d), routes (n,) bool (True = worse mode) -> actions (n, 2)."""
@@ -109,6 +120,7 @@ def _expert_actions(task: str, obs: np.ndarray, routes: np.ndarray, rng) -> np.n
 class ToySuite(Suite):
     tasks = ("bandit", "reach")
     default_tasks = ("bandit", "reach")
+    budget_overrides = {"standard": {"rollout": {"n_envs": 40, "n_steps": 100, "n_groups": 8, "group_size": 8}}}
     family = "toy"
     eval_rule = "one episode per fixed evaluation state; bandit: return (optimum 1.0); reach: success"
 

@@ -164,24 +164,31 @@ def test_group_clip_and_bad_mode():
 # reward scaling
 
 
-def test_running_return_std():
+def test_running_return_std_follows_the_reference_scaler():
+    """DPPO's RunningRewardScaler: running return with gamma 0.99 (the default, whatever the task's
+    gamma), Chan's parallel moments with M2 / (count - 1), scaled rewards clipped to +-10."""
     rng = np.random.default_rng(3)
-    n, gamma = 4, 0.9
-    scaler = RunningReturnStd(n, gamma)
-    all_returns, ret = [], np.zeros(n)
+    n = 4
+    scaler = RunningReturnStd(n)
+    assert scaler.gamma == 0.99 and scaler.clip == 10.0
+    ret, count, mean, var = np.zeros(n), 1e-4, 0.0, 1.0
     for _ in range(3):  # state carries over between calls
         rewards = rng.normal(1.0, 2.0, size=(11, n))
         ended = rng.random((11, n)) < 0.2
         out = scaler(rewards, ended)
+        rets = []
         for t in range(11):
-            for i in range(n):
-                ret[i] = ret[i] * gamma + rewards[t, i]
-                all_returns.append(ret[i])
-                if ended[t, i]:
-                    ret[i] = 0.0
-        # pooled variance of every return so far, with the prior pseudo-count 1e-4 at mean 0, var 1
-        x, c0 = np.array(all_returns), 1e-4
-        mean = x.sum() / (c0 + len(x))
-        var = (c0 * (1.0 + mean**2) + ((x - mean) ** 2).sum()) / (c0 + len(x))
-        np.testing.assert_allclose(scaler.var, var, rtol=1e-9)
-        np.testing.assert_allclose(out, rewards / np.sqrt(var + 1e-8), rtol=1e-9)
+            ret = ret * 0.99 + rewards[t]
+            rets.append(ret.copy())
+            ret = np.where(ended[t], 0.0, ret)
+        x = np.array(rets).ravel()
+        tot = count + x.size
+        delta = x.mean() - mean
+        m2 = var * count + x.var() * x.size + delta**2 * count * x.size / tot
+        mean, var, count = mean + delta * x.size / tot, m2 / (tot - 1), tot
+        np.testing.assert_allclose(scaler.var, var, rtol=1e-12)
+        np.testing.assert_allclose(out, np.clip(rewards / np.sqrt(var + 1e-8), -10, 10), rtol=1e-12)
+    scaler.count, scaler.var = 1e9, 1e-2  # a settled small return std: a reward of 5 scales to ~50
+    out = scaler(np.array([[5.0, -5.0, 0.5, 0.0]]), np.zeros((1, n), bool))
+    np.testing.assert_allclose(out[0, :2], [10.0, -10.0])
+    assert abs(out[0, 2]) < 10

@@ -18,6 +18,7 @@ from bench.cli import main
 from bench.config import BUDGETS
 from bench.registry import METHODS, SUITES
 from bench.results import COLUMNS, RESULTS_FILE
+from bench.trial import TrialSpec, config_hash, run_trial
 
 BENCH = Path(sys.executable).with_name("bench")
 NO_CUDA = pytest.mark.skipif(torch.cuda.is_available(), reason="needs a machine without CUDA")
@@ -65,6 +66,9 @@ def test_list_json(capfd):
         assert s["tasks"] == list(SUITES.get(name).tasks) and set(s["default_tasks"]) <= set(s["tasks"])
     for name, m in data["methods"].items():
         assert m["policy"] == METHODS.get(name).policy and isinstance(m["config"], dict)
+    samplers = {name: m["eval_sampler"] for name, m in data["methods"].items()}
+    assert samplers["neighbor_grpo"] == samplers["mix_grpo"] == "ode" and samplers["dppo"] == "ddpm"
+    assert samplers["gaussian_ppo"] == "gaussian-mean"
 
 
 def test_console_script_list_json():
@@ -246,3 +250,43 @@ def test_perf_command_writes_its_table(capfd, tmp_path):
         assert set(r["split_s"]) == {"env", "sample", "value", "update"}
     assert rows["dppo"]["nfe_per_env_step"] > rows["gaussian_ppo"]["nfe_per_env_step"] > 0
     assert "raw env ceiling" in stdout and "of ceiling" in stdout
+
+
+# ---------------------------------------------------------------------------------------------
+# budgets and the dry-run plan
+
+
+@pytest.mark.parametrize("suite_name", SUITES.names())
+def test_dry_run_plans_enough_iterations_on_every_suite(suite_name, capfd, tmp_path):
+    """Every registered method runs >= 10 iterations at quick and >= 50 at standard on every task of
+    every suite; the plan runs and writes nothing."""
+    for budget, least in (("quick", 10), ("standard", 50)):
+        rc, out, err = cli(capfd, "run", "--suite", suite_name, "--tasks", "all", "--methods", "all", "--seeds", "1",
+                           "--budget", budget, "--results", tmp_path / "r", "--dry-run", "--json")
+        assert rc == 0, err
+        trials = json.loads(out)["trials"]
+        assert {t["method"] for t in trials} == set(METHODS.names())
+        for t in trials:
+            assert {"suite", "task", "method", "seed", "iterations", "env_steps", "eval_points"} <= set(t)
+            assert t["iterations"] >= least, (budget, t)
+            assert t["env_steps_per_iteration"] * (t["iterations"] - 1) < t["env_steps"]
+    assert not (tmp_path / "r").exists()
+
+
+def test_custom_budget_is_typed_validated_recorded_and_hashed(capfd, tmp_path):
+    base = ["run", "--suite", "toy", "--tasks", "bandit", "--methods", "dppo", "--seeds", "1", "--budget", "smoke",
+            "--results", tmp_path / "r"]
+    for bad, needle in (("budget.env_stepz=5", "budget.env_stepz"), ("budget.env_steps=lots", "type int"),
+                        ("budget.eval_every=0", "positive"), ("budget.name=x", "--budget")):
+        assert_user_error(*cli(capfd, *base, "--set", bad)[::2], needle)
+    assert not (tmp_path / "r").exists()
+    rc, out, err = cli(capfd, *base, "--set", "budget.env_steps=500", "--set", "budget.eval_every=250",
+                       "--dry-run", "--json")
+    plan = json.loads(out)["trials"][0]
+    assert rc == 0 and plan["env_steps"] == 500 and plan["eval_points"] == 3
+    spec = TrialSpec("toy", "bandit", "dppo", 0, "smoke", (("budget.env_steps", "500"),))
+    assert config_hash(spec) != config_hash(TrialSpec("toy", "bandit", "dppo", 0, "smoke"))
+    result = run_trial(spec)
+    assert result["status"] == "ok", result["error"]
+    assert result["meta"]["budget_spec"]["env_steps"] == 500
+    assert 500 <= result["records"][-1]["env_steps"] <= 500 + 8 * 1

@@ -69,36 +69,61 @@ def _policy(act_steps=3, seed=0):
     return DiffusionPolicy(DiffusionConfig(denoising_steps=K, denoiser_dims=(32, 32)), 5, 2, 4, act_steps)
 
 
+def _saturating_policy():
+    """A policy whose noise prediction is a large constant: x0_hat clamps to +1, so the final latent
+    lies outside [-1, 1] for about half of the elements (the executed action saturates)."""
+    pol = _policy()
+    last = [m for m in pol.net.modules() if isinstance(m, torch.nn.Linear)][-1]
+    with torch.no_grad():
+        last.weight.zero_(), last.bias.fill_(-5.0)
+    return pol
+
+
 @pytest.mark.parametrize("reduce", ["mean", "sum"])
 def test_sampled_step_logprob_is_closed_form_gaussian(reduce):
-    pol, sc = _policy(), SamplerConfig("ddpm", logprob_reduce=reduce)
+    pol, sc = _saturating_policy(), SamplerConfig("ddpm", logprob_reduce=reduce)
     obs = torch.randn(8, 5)
     out = pol.sample(obs, sc, generator=torch.Generator().manual_seed(1))
+    assert (out.chain[:, -1].abs() > 1).any() and torch.equal(out.actions, out.chain[:, -1].clamp(-1, 1))
     ts = pol.timesteps(sc)
-    for j in [0, 7, K - 1]:
+    for j in range(K):  # every step, the last (saturating) one included
         x, x_next = out.chain[:, j], out.chain[:, j + 1]
         mean, std = pol.step_dist(x, ts[j].expand(8), ts[j + 1].expand(8), obs, sc)
         std = torch.clamp(std, min=max(sc.min_sampling_std, sc.min_logprob_std))
-        if j == K - 1:  # the stored final latent is clamped to [-1, 1]; score the unclamped draw
-            continue
         lp = torch.distributions.Normal(mean, std).log_prob(x_next).clamp(-5, 2)[:, :3]
         expect = lp.mean(dim=(1, 2)) if reduce == "mean" else lp.sum(dim=(1, 2))
         torch.testing.assert_close(out.logprob[:, j], expect, rtol=1e-5, atol=1e-5)
 
 
 @pytest.mark.parametrize("kind", ["ddpm", "ddim", "sde"])
-def test_recomputed_logprobs_equal_rollout(kind):
-    """Before any update the ratio exp(new - old) of every stored transition is 1."""
-    pol = _policy()
+@pytest.mark.parametrize("saturating", [False, True])
+def test_recomputed_logprobs_equal_rollout(kind, saturating):
+    """Before any update the ratio exp(new - old) of every stored transition is exactly 1, at every
+    step including the last, also when the executed actions saturate."""
+    pol = _saturating_policy() if saturating else _policy()
     sc = SamplerConfig(kind, steps=None if kind == "ddpm" else 10)
     obs = torch.randn(16, 5)
     out = pol.sample(obs, sc, generator=torch.Generator().manual_seed(2))
+    if saturating:
+        assert (out.chain[:, -1, :3].abs() > 1).any()
     S = out.logprob.shape[1]
-    j = torch.arange(S - 1).repeat(16)  # last stored latent is clamped; skip it
-    b = torch.arange(16).repeat_interleave(S - 1)
+    j = torch.arange(S).repeat(16)
+    b = torch.arange(16).repeat_interleave(S)
     new, _, _ = pol.step_logprob(obs[b], out.chain[b, j], out.chain[b, j + 1], j, sc)
     ratio = torch.exp(new - out.logprob[b, j])
-    torch.testing.assert_close(ratio, torch.ones_like(ratio), rtol=0, atol=1e-5)
+    torch.testing.assert_close(ratio, torch.ones_like(ratio), rtol=0, atol=1e-6)
+
+
+def test_ode_rollout_is_a_deterministic_map_of_its_initial_noise():
+    """kind='ode' in a fine-tuning rollout adds no step noise (no min_sampling_std floor): two rollouts
+    from the same initial noise with different generators are bitwise identical."""
+    pol, sc = _policy(), SamplerConfig("ode", steps=10)
+    obs, init = torch.randn(6, 5), torch.randn(6, 4, 2)
+    a = pol.sample(obs, sc, generator=torch.Generator().manual_seed(0), init_noise=init, record_logprob=False)
+    b = pol.sample(obs, sc, generator=torch.Generator().manual_seed(1), init_noise=init, record_logprob=False)
+    assert torch.equal(a.chain, b.chain) and torch.equal(a.actions, b.actions)
+    c = pol.sample(obs, sc, generator=torch.Generator().manual_seed(0), init_noise=init + 0.1, record_logprob=False)
+    assert not torch.equal(a.actions, c.actions)
 
 
 def test_eval_sampling_is_near_deterministic_and_in_range():
@@ -151,12 +176,12 @@ def test_bf16_precision_rescoring_matches_rollout_and_stays_close_to_fp32():
     bf.load_state_dict(pol.state_dict())
     sc, obs = SamplerConfig("ddpm"), torch.randn(16, 5)
     out = bf.sample(obs, sc, generator=torch.Generator().manual_seed(2))
-    j = torch.arange(K - 1).repeat(16)
-    b = torch.arange(16).repeat_interleave(K - 1)
+    j = torch.arange(K).repeat(16)
+    b = torch.arange(16).repeat_interleave(K)
     new, _, _ = bf.step_logprob(obs[b], out.chain[b, j], out.chain[b, j + 1], j, sc)
     ratio = torch.exp(new - out.logprob[b, j])
     torch.testing.assert_close(ratio, torch.ones_like(ratio), rtol=0, atol=1e-5)
-    x, t = out.chain[b, j], torch.arange(K - 1).flip(0).repeat(16)
+    x, t = out.chain[b, j], torch.arange(K).flip(0).repeat(16)
     e32, e16 = pol.eps(x, t, obs[b]), bf.eps(x, t, obs[b])
     assert e16.dtype == torch.float32
     assert 0 < (e16 - e32).abs().mean() < 0.02 * e32.abs().mean()

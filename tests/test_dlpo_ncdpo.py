@@ -9,6 +9,7 @@ import torch
 
 from bench.ppo import chain_step_loss
 from bench.pretrain import demo_tensors, get_demos
+from bench.seeding import derive_seed
 from bench.trial import TrialSpec, build_method
 from methods.dlpo import batch_advantages
 
@@ -85,8 +86,16 @@ def test_dlpo_demo_term_is_the_pretraining_bc_loss():
     method, ctx = _dlpo(beta=0.5)
     try:
         episodes, _ = get_demos(ctx.suite, ctx.task, ctx.budget.demo_episodes)
-        obs_d, act_d = demo_tensors(episodes, ctx.spec, ctx.normalizer)  # the pretraining code's tensors
+        # behaviour cloning's split: a permutation seeded by the trial's pretraining seed, 10% held out
+        seed = derive_seed("toy", ctx.task, 0, "pretrain")
+        order = np.random.default_rng(seed).permutation(len(episodes))
+        n_hold = int(0.1 * len(episodes))
+        assert n_hold > 0
+        train = [episodes[i] for i in order[n_hold:]]
+        obs_d, act_d = demo_tensors(train, ctx.spec, ctx.normalizer)  # the pretraining code's tensors
         assert torch.equal(method.demos[0], obs_d) and torch.equal(method.demos[1], act_d)
+        obs_all, _ = demo_tensors(episodes, ctx.spec, ctx.normalizer)
+        assert len(obs_d) < len(obs_all)  # the held-out episodes are not trained on
         assert act_d.shape[1:] == method.actor.shape  # chunked with the policy's horizon
         g1, g2 = torch.Generator().manual_seed(5), torch.Generator().manual_seed(5)
         got = method.demo_loss(g1)

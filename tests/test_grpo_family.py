@@ -46,12 +46,14 @@ def test_advantage_modes_match_formulas():
 
 def test_mix_grpo_window_schedule():
     S, w = 20, 4
-    starts = [window_start("progressive", it, S, w, 1, 25, 0, 0) for it in range(0, 25 * 18, 25)]
-    assert starts == list(range(17)) + [0]  # advances every tau iterations, rolls back past the end
-    assert [window_start("progressive", it, S, w, 2, 3, 0, 0) for it in (0, 2, 3, 6, 24, 27)] == [0, 0, 2, 4, 16, 1]
+    starts = [window_start("progressive", it, S, w, 1, 25, 0, 0) for it in range(0, 25 * 17, 25)]
+    # advances every tau iterations, rolls back past the end; the window never reaches the last step
+    assert starts == list(range(16)) + [0]
+    assert max(starts) + w - 1 == S - 2
+    assert [window_start("progressive", it, S, w, 2, 3, 0, 0) for it in (0, 2, 3, 6, 24, 27)] == [0, 0, 2, 4, 0, 2]
     assert window_start("frozen", 99, S, w, 1, 25, 5, 0) == 5
     rand = [window_start("random", it, S, w, 1, 25, 0, 7) for it in range(50)]
-    assert min(rand) >= 0 and max(rand) <= S - w and len(set(rand)) > 5
+    assert min(rand) >= 0 and max(rand) <= S - 1 - w and len(set(rand)) > 5
     assert rand == [window_start("random", it, S, w, 1, 25, 0, 7) for it in range(50)]
 
 
@@ -129,3 +131,21 @@ def test_diversity_metric():
     x = torch.zeros(4, 1, 2)
     x[1, 0, 0] = 3.0  # group 0: distance 3 between its two members; group 1 identical
     assert first_chunk_diversity(x, 2) == pytest.approx(1.5)
+
+
+def test_neighbor_rollouts_are_deterministic_ode_maps_of_the_perturbed_noise():
+    """Neighbor GRPO's only exploration is the initial-noise perturbation: the same initial noises give
+    bitwise-identical action chunks whatever the generator's state, different ones do not."""
+    method, ctx = build_method(TrialSpec("toy", "reach", "neighbor_grpo", 0, "smoke"))
+    obs = torch.as_tensor(ctx.env.reset(), dtype=torch.float32)
+    x_K = torch.randn(len(obs), *method.actor.shape, generator=torch.Generator().manual_seed(3))
+    a = method.actor.sample(obs, method.sampler, generator=torch.Generator().manual_seed(0), init_noise=x_K,
+                            record_logprob=False)
+    b = method.actor.sample(obs, method.sampler, generator=torch.Generator().manual_seed(1), init_noise=x_K,
+                            record_logprob=False)
+    assert torch.equal(a.chain, b.chain) and torch.equal(a.actions, b.actions)
+    c = method.actor.sample(obs, method.sampler, generator=torch.Generator().manual_seed(0),
+                            init_noise=perturbed_noise(x_K[:1], len(obs), 0.3, torch.Generator().manual_seed(4)),
+                            record_logprob=False)
+    assert len(torch.unique(c.actions.flatten(1), dim=0)) == len(obs)  # perturbed members differ
+    ctx.env.close()

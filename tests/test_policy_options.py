@@ -66,9 +66,9 @@ def test_evaluate_pads_a_short_last_batch():
     env = suite.make_env("bandit", 10, 0)
     norm = Normalizer.from_bounds((-1, -1), (1, 1), 2)
     ids = np.arange(64)
-    rets, succ = evaluate(env, norm, lambda o: torch.zeros(o.shape[0], 1, 2), ids)
+    rets, succ, _ = evaluate(env, norm, lambda o: torch.zeros(o.shape[0], 1, 2), ids)
     assert rets.shape == (64,) and succ.shape == (64,)
-    alone, _ = evaluate(suite.make_env("bandit", 4, 0), norm, lambda o: torch.zeros(o.shape[0], 1, 2), ids[60:])
+    alone, _, _ = evaluate(suite.make_env("bandit", 4, 0), norm, lambda o: torch.zeros(o.shape[0], 1, 2), ids[60:])
     np.testing.assert_array_equal(rets[60:], alone)
 
 

@@ -35,7 +35,7 @@ def _smoke(method: str, task: str) -> dict:
 
 
 def _without_timing(records: list[dict]) -> list[dict]:
-    return [{k: v for k, v in r.items() if k != "wall_s"} for r in records]
+    return [{k: v for k, v in r.items() if k not in ("wall_s", "eval_s")} for r in records]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -52,6 +52,11 @@ def test_smoke_trial(method, task):
     assert len(recs) >= 2
     assert recs[0]["env_steps"] == 0 and recs[0]["iteration"] == 0 and recs[0]["grad_steps"] == 0
     assert recs[-1]["env_steps"] >= budget.env_steps
+    # no method's scored evaluation is past the budget by more than one vector step
+    cfg = METHODS.get(method).Config(**result["meta"]["config"])
+    act_steps = SUITES.get("toy")().spec(task).act_steps
+    assert recs[-1]["env_steps"] <= budget.env_steps + METHODS.get(method).n_envs(cfg) * act_steps
+    assert all(r["eval_sampler"] == METHODS.get(method).eval_sampler for r in recs)
     assert [r["eval_index"] for r in recs] == list(range(len(recs)))
     steps = [r["env_steps"] for r in recs]
     iters = [r["iteration"] for r in recs]

@@ -140,7 +140,7 @@ def test_nan_and_crashing_trials_are_isolated(faulty_plugins, tmp_path):
     grid = build_grid("toy", ["bandit"], ["gaussian_ppo", "nan_ppo"], 1, "smoke", {})
     grid += build_grid("toy_crash", ["bandit"], ["gaussian_ppo"], 1, "smoke", {})
     summary = run_sweep(grid, tmp_path, "ray", workers=2, log=logs.append)
-    assert summary == {"total": 3, "ran": 3, "failed": 2}
+    assert {k: summary[k] for k in ("total", "ran", "failed")} == {"total": 3, "ran": 3, "failed": 2}
     df = res.load(tmp_path)
     by = {(r.suite, r.method): r for r in df.groupby(["suite", "method"]).head(1).itertuples()}
     assert by[("toy", "gaussian_ppo")].status == "ok"
@@ -198,3 +198,43 @@ def test_lost_ray_node_mid_sweep_gives_identical_results(tmp_path):
     finally:
         ray.shutdown()
         cluster.shutdown()
+
+
+def _processes_with_env(needle: str) -> list[int]:
+    """PIDs whose environment contains `needle` (the test's private cache path): the sweep's Ray
+    driver, raylet, GCS and workers all inherit it."""
+    pids = []
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit() and int(d.name) != os.getpid():
+            try:
+                if needle.encode() in (d / "environ").read_bytes():
+                    pids.append(int(d.name))
+            except OSError:
+                pass
+    return pids
+
+
+@pytest.mark.parametrize("sig,code", [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
+def test_signal_stops_the_sweep_and_the_rerun_completes_it(sig, code, reference, tmp_path):
+    """SIGINT / SIGTERM mid-sweep (Ray): the driver stops within seconds with 128 + signal, says how to
+    resume, keeps finished rows, leaves no process behind; rerunning completes an identical table."""
+    results, cache = tmp_path / "results", tmp_path / "cache"
+    ray_sweep = [a for a in SWEEP if a not in ("--scheduler", "serial")] + ["--workers", "2"]
+    proc = subprocess.Popen(BENCH + ray_sweep + ["--results", str(results)], env=_env(cache), cwd=REPO,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    assert _wait_for(lambda: _checkpoint_with_evals(results, 2), proc), "the sweep ended before a checkpoint"
+    t0 = time.time()
+    proc.send_signal(sig)
+    out, err = proc.communicate(timeout=60)
+    assert time.time() - t0 < 20, "the sweep took too long to stop"
+    assert proc.returncode == code, (out, err)
+    assert f"stopped by {sig.name}" in out and "rerun the same command to resume" in out
+    assert "Traceback" not in err and "SIGTERM received" not in err
+    deadline = time.time() + 20
+    while _processes_with_env(str(cache)) and time.time() < deadline:
+        time.sleep(0.5)
+    assert not _processes_with_env(str(cache)), "processes of the stopped sweep are still running"
+    rerun = subprocess.run(BENCH + ray_sweep + ["--results", str(results)], env=_env(cache), capture_output=True,
+                           text=True, timeout=300, cwd=REPO)
+    assert rerun.returncode == 0, rerun.stderr
+    pd.testing.assert_frame_equal(_table(results), reference)

@@ -139,8 +139,8 @@ def mixed(tmp_path_factory):
 
 def test_failed_trial_recorded(mixed):
     _, (rc, out, df), (rc2, out2, df2) = mixed
-    assert rc == 0 and "done: 2 ran, 1 failed" in out
-    assert "FAILED: _Boom: deliberate failure" in out
+    assert rc == 1 and "done: 2 ran, 1 failed" in out  # exit status 1: some trial failed
+    assert "FAILED: _Boom: deliberate failure" in out and "failed: toy/bandit/failing_method_for_tests/seed0" in out
     bad = df[df["method"] == "failing_method_for_tests"]
     good = df[df["method"] == "gaussian_ppo"]
     assert len(bad) == 1 and bad["status"].iloc[0] == "failed" and bad["eval_index"].iloc[0] == -1
@@ -148,7 +148,7 @@ def test_failed_trial_recorded(mixed):
     assert err.startswith("_Boom: deliberate failure from the test suite") and "Traceback" in err
     assert len(good) >= 2 and (good["status"] == "ok").all() and (good["error"] == "").all()
     assert good["env_steps"].max() >= SMOKE_STEPS
-    assert rc2 == 0 and "1 already done, 1 to run" in out2 and "done: 1 ran, 1 failed" in out2
+    assert rc2 == 1 and "1 already done, 1 to run" in out2 and "done: 1 ran, 1 failed" in out2
     assert_same_table(df2[df2["status"] == "ok"], good)
     assert (df2["method"] == "failing_method_for_tests").sum() == 1  # the retry replaced the old row
 

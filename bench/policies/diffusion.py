@@ -76,8 +76,8 @@ class SamplerConfig:
 class Chain:
     """One sampling pass over B observations. S sampler steps."""
 
-    actions: torch.Tensor  # (B, Ta, Da) = chain[:, -1], clamped to [-1, 1]
-    chain: torch.Tensor  # (B, S + 1, Ta, Da) latents x_{t_0} .. x_{t_S}
+    actions: torch.Tensor  # (B, Ta, Da) = chain[:, -1] clamped to [-1, 1]: the executed chunk
+    chain: torch.Tensor  # (B, S + 1, Ta, Da) latents x_{t_0} .. x_{t_S} exactly as sampled (unclamped)
     logprob: torch.Tensor | None  # (B, S) per-step log-probs (reduced), None in eval mode
     timesteps: torch.Tensor  # (S + 1,) long, t_S = -1
 
@@ -197,7 +197,8 @@ class DiffusionPolicy(nn.Module):
 
         train=True: fine-tuning rollout (std floored at min_sampling_std on stochastic steps, per-step
         log-probs recorded). train=False: evaluation (std floor 1e-3, no noise at the last step).
-        stochastic_mask (S,) bool: steps with False are deterministic (mean only, std 0).
+        stochastic_mask (S,) bool: steps with False are deterministic (mean only, std 0); with
+        sc.kind == 'ode' every step is (no std floor, no noise: a deterministic map of init_noise).
         frozen/n_frozen: the first n_frozen steps run `frozen` (DPPO's frozen pretrained copy).
         timesteps: (S + 1,) a custom descending sequence ending at -1 (e.g. MixGRPO-Flash).
         """
@@ -212,7 +213,8 @@ class DiffusionPolicy(nn.Module):
         x = init_noise if init_noise is not None else torch.randn(B, *self.shape, generator=generator)
         chain, logps = [x], []
         for j in range(S):
-            stoch = True if stochastic_mask is None else bool(stochastic_mask[j])
+            # an ODE chain has no step noise at all: no std floor applies to it
+            stoch = sc.kind != "ode" and (True if stochastic_mask is None else bool(stochastic_mask[j]))
             t = ts[j].expand(B)
             net = frozen if j < n_frozen else None
             mean, std = self.step_dist(x, t, ts[j + 1].expand(B), obs, sc, stoch, net)
@@ -226,9 +228,9 @@ class DiffusionPolicy(nn.Module):
                 logps.append(self.gaussian_logprob(x_next, mean, std, sc) if stoch else torch.zeros(B))
             x = x_next
             chain.append(x)
-        chain_t = torch.stack(chain, 1)
-        chain_t[:, -1] = chain_t[:, -1].clamp(-1, 1)
-        return Chain(chain_t[:, -1], chain_t, torch.stack(logps, 1) if logps else None, ts)
+        # the chain keeps the unclamped final latent (what its last log-prob scores); only the executed
+        # action is clamped
+        return Chain(x.clamp(-1, 1), torch.stack(chain, 1), torch.stack(logps, 1) if logps else None, ts)
 
     def draw_noise(self, B: int, sc: SamplerConfig, generator: torch.Generator | None = None,
                    timesteps: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:

@@ -1,9 +1,10 @@
-"""Gaussian policy over action chunks: MLP mean (tanh), state-independent learnable std."""
+"""Gaussian policy over action chunks: MLP mean (tanh-squashed by default), state-independent learnable std."""
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Literal
 
 import torch
 from torch import nn
@@ -18,7 +19,8 @@ class GaussianConfig:
     std_init: float = 0.1
     std_min: float = 0.01
     std_max: float = 0.2
-    logprob_clip: tuple[float, float] = (-5.0, 2.0)  # per element, as DPPO's Gaussian baseline
+    logprob_clip: tuple[float, float] = (-5.0, 2.0)  # of the mean log-prob, as DPPO's Gaussian baseline
+    squash: bool = True  # tanh on the mean (DPPO's Gaussian); False for a standard PPO from scratch
 
 
 class GaussianPolicy(nn.Module):
@@ -36,9 +38,10 @@ class GaussianPolicy(nn.Module):
             self.log_std.fill_(math.log(std_init))
 
     def mean(self, obs: torch.Tensor) -> torch.Tensor:
-        """obs (B, obs_dim) -> mean chunk (B, Ta, Da) in [-1, 1]."""
+        """obs (B, obs_dim) -> mean chunk (B, Ta, Da) (in [-1, 1] when squashed)."""
         self.nfe += obs.shape[0]
-        return torch.tanh(run_on_device(self.net, obs)).view(-1, *self.shape)
+        out = run_on_device(self.net, obs).view(-1, *self.shape)
+        return torch.tanh(out) if self.cfg.squash else out
 
     def to_device(self, device: str | torch.device) -> GaussianPolicy:
         """Move the mean network to `device`; the std parameter and sampling math stay on the CPU."""
@@ -48,23 +51,34 @@ class GaussianPolicy(nn.Module):
     def std(self) -> torch.Tensor:
         return self.log_std.exp().clamp(self.cfg.std_min, self.cfg.std_max)
 
-    def logprob(self, mean: torch.Tensor, actions: torch.Tensor, std: torch.Tensor | None = None) -> torch.Tensor:
-        """Mean over executed (act_steps x Da) elements of clamped per-element log-probs: (B,)."""
+    def logprob(self, mean: torch.Tensor, actions: torch.Tensor, std: torch.Tensor | None = None,
+                reduce: Literal["mean", "sum"] = "mean") -> torch.Tensor:
+        """Log-prob of the executed (act_steps x Da) elements: (B,). `mean`: the mean over elements,
+        clamped to logprob_clip (DPPO's Gaussian: the clamp acts on the mean, not per element);
+        `sum`: the joint log-density, unclamped (standard PPO)."""
         std = self.std() if std is None else std
         lp = -((actions - mean) ** 2) / (2 * std**2) - torch.log(std) - 0.5 * math.log(2 * math.pi)
-        return lp.clamp(*self.cfg.logprob_clip)[:, : self.act_steps].mean(dim=(1, 2))
+        lp = lp[:, : self.act_steps]
+        if reduce == "sum":
+            return lp.sum(dim=(1, 2))
+        return lp.mean(dim=(1, 2)).clamp(*self.cfg.logprob_clip)
 
     def entropy(self) -> torch.Tensor:
         return (0.5 + 0.5 * math.log(2 * math.pi) + torch.log(self.std()))[: self.act_steps].mean()
 
-    def sample(self, obs, generator: torch.Generator | None = None, deterministic: bool = False):
-        """-> (actions (B, Ta, Da), logprob (B,))."""
+    def sample(self, obs, generator: torch.Generator | None = None, deterministic: bool = False,
+               noise_clip: float | None = None, reduce: Literal["mean", "sum"] = "mean"):
+        """-> (actions (B, Ta, Da), logprob (B,)). noise_clip: the standard-normal draw is clamped to
+        +-noise_clip (DPPO's randn_clip_value), None = unclipped."""
         mean = self.mean(obs)
         if deterministic:
             return mean, torch.zeros(obs.shape[0])
         std = self.std()
-        a = mean + std * torch.randn(mean.shape, generator=generator)
-        return a, self.logprob(mean, a, std)
+        z = torch.randn(mean.shape, generator=generator)
+        if noise_clip is not None:
+            z = z.clamp(-noise_clip, noise_clip)
+        a = mean + std * z
+        return a, self.logprob(mean, a, std, reduce)
 
     def bc_loss(self, obs, a0, generator=None) -> torch.Tensor:
         return ((self.mean(obs) - a0) ** 2).mean()
