@@ -90,7 +90,7 @@ class MetaWorldSuite(Suite):
     # 500-step episodes; evaluations are one episode per goal (a multiple of 50 states, ids % 50 cover
     # every goal once); a group iteration of 4 x 4 episodes is 8k env steps
     budget_overrides = {
-        "quick": {"env_steps": 80_000, "eval_every": 16_000, "eval_episodes": 50,
+        "quick": {"env_steps": 80_000, "eval_every": 40_000, "eval_episodes": 50,
                   "rollout": {"n_envs": 16, "n_steps": 32, "n_groups": 4, "group_size": 4}},
         "standard": {"eval_episodes": 100,
                      "rollout": {"n_envs": 40, "n_steps": 100, "n_groups": 4, "group_size": 8}},
