@@ -174,8 +174,11 @@ def _build(spec: TrialSpec):
     from_scratch = getattr(cfg, "init", "pretrained") == "scratch"
     if from_scratch:
         policy = build_policy(method_cls.policy, settings, env_spec)
-        normalizer = Normalizer.from_bounds(env_spec.obs_low, env_spec.obs_high, env_spec.act_dim)
-        pre_info = {"init": "scratch"}
+        # raw observations, as a standard PPO: dividing gym's by the fixed obs box (10) kept PPO from
+        # scratch at a third of SB3's Hopper return (docs/ppo-scratch-vs-sb3.md)
+        ones = (1.0,) * env_spec.obs_dim
+        normalizer = Normalizer.from_bounds(tuple(-x for x in ones), ones, env_spec.act_dim)
+        pre_info = {"init": "scratch", "observations": "raw"}
     else:
         policy, normalizer, pre_info = pretrain(
             suite, spec.task, env_spec, method_cls.policy, settings, budget.pretrain_steps,
