@@ -17,6 +17,9 @@ for variant, label, color in [("ours+rawobs", "gaussian_ppo init=scratch (raw ob
     for c in curves:
         ax.plot(grid, c, color=color, alpha=0.2, lw=0.8)
     ax.plot(grid, curves.mean(0), color=color, lw=2, label=f"{label} ({len(curves)} seeds)")
-ax.set_xlabel("env steps"); ax.set_ylabel("evaluation return (10 episodes, mean action)")
-ax.set_title("Hopper-v5, PPO from scratch: ours vs SB3"); ax.legend(fontsize=7, loc="upper left")
-fig.tight_layout(); fig.savefig("docs/ppo-scratch-vs-sb3-fixed.png", dpi=110, metadata={"Software": None})
+ax.set_xlabel("env steps")
+ax.set_ylabel("evaluation return (10 episodes, mean action)")
+ax.set_title("Hopper-v5, PPO from scratch: ours vs SB3")
+ax.legend(fontsize=7, loc="upper left")
+fig.tight_layout()
+fig.savefig("docs/ppo-scratch-vs-sb3-fixed.png", dpi=110, metadata={"Software": None})
