@@ -143,6 +143,8 @@ def analyze(df: pd.DataFrame, reps: int, seed: int) -> dict:
     tid = {(r.suite, r.budget, r.task, r.method, int(r.seed)): r.trial_id
            for r in final[["suite", "budget", "task", "method", "seed", "trial_id"]].itertuples(index=False)}
     out = {"groups": [], "superseded": superseded}
+    firsts = df[(df["status"] == "ok") & (df["eval_index"] == 0)]
+    start_scores = dict(zip(firsts["trial_id"], firsts["normalized_score"].astype(np.float64)))
     for grp in groups:
         lab = (grp.suite, grp.budget)
         agg = stats.interval_estimates(grp.matrices, reps=reps, seed=seed, label=lab)
@@ -164,8 +166,16 @@ def analyze(df: pd.DataFrame, reps: int, seed: int) -> dict:
             c = c.sort_values("seed")
             x = c["normalized_score"].to_numpy(dtype=np.float64)[:, None]
             p, lo, hi = stats.bootstrap(x, stats.mean, reps, stats.stream_seed(seed, lab, task, method, "task"))
+            # the pretrained policy's score (env step 0, the shared checkpoint) and each run's change from it
+            x0 = c["trial_id"].map(start_scores).to_numpy(dtype=np.float64)[:, None]
+            p0, lo0, hi0 = stats.bootstrap(x0, stats.mean, reps, stats.stream_seed(seed, lab, task, method, "start"))
+            pd_, lod, hid = stats.bootstrap(x - x0, stats.mean, reps,
+                                            stats.stream_seed(seed, lab, task, method, "improvement"))
             per_task.append({"suite": grp.suite, "budget": grp.budget, "task": task, "method": method,
                              "seeds": len(c), "score": float(p), "ci_low": float(lo), "ci_high": float(hi),
+                             "start": float(p0), "start_low": float(lo0), "start_high": float(hi0),
+                             "improvement": float(pd_), "improvement_low": float(lod),
+                             "improvement_high": float(hid), "grad_steps": float(c["grad_steps"].mean()),
                              "success_rate": float(c["success_rate"].mean()),
                              "return_mean": float(c["return_mean"].mean()),
                              "env_steps": float(c["env_steps"].mean()), "wall_s": float(c["wall_s"].mean()),
@@ -215,6 +225,10 @@ def long_rows(result: dict) -> list[dict]:
         for row in r["per_task"].to_dict("records"):
             add(g, "per_task", "mean", row["score"], row["ci_low"], row["ci_high"], row["method"], task=row["task"],
                 n_runs=row["seeds"], n_tasks=1)
+            add(g, "per_task_pretrained", "mean", row["start"], row["start_low"], row["start_high"], row["method"],
+                task=row["task"], n_runs=row["seeds"], n_tasks=1)
+            add(g, "per_task_improvement", "mean of final - pretrained", row["improvement"], row["improvement_low"],
+                row["improvement_high"], row["method"], task=row["task"], n_runs=row["seeds"], n_tasks=1)
         for (task, m), (grid, p, lo, hi, n) in sorted(r["task_curves"].items()):
             for k, xv in enumerate(grid):
                 add(g, "learning_curve_env_steps", "mean", p[k], lo[k], hi[k], m, task=task, x=float(xv),

@@ -51,11 +51,13 @@ def aggregate_table(r: dict) -> Table:
 
 
 def task_table(r: dict) -> Table:
-    rows = [[d["task"], d["method"], str(d["seeds"]), _ci((d["score"], d["ci_low"], d["ci_high"])),
-             _num(d["success_rate"]), _num(d["return_mean"], 3), _num(d["env_steps"], 0), _num(d["nfe"], 0),
-             _num(d["wall_s"], 1)] for d in r["per_task"].to_dict("records")]
-    return ["task", "method", "seeds", "mean score [95% CI]", "success rate", "return", "env steps", "nfe",
-            "wall s"], rows
+    rows = [[d["task"], d["method"], str(d["seeds"]), _ci((d["start"], d["start_low"], d["start_high"])),
+             _ci((d["score"], d["ci_low"], d["ci_high"])),
+             _ci((d["improvement"], d["improvement_low"], d["improvement_high"])),
+             _num(d["success_rate"]), _num(d["return_mean"], 3), _num(d["env_steps"], 0), _num(d["grad_steps"], 0),
+             _num(d["nfe"], 0), _num(d["wall_s"], 1)] for d in r["per_task"].to_dict("records")]
+    return ["task", "method", "seeds", "pretrained (step 0) [95% CI]", "final [95% CI]", "improvement [95% CI]",
+            "success rate", "return", "env steps", "optimizer steps", "nfe", "wall s"], rows
 
 
 def poi_table(r: dict) -> Table:

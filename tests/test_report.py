@@ -175,3 +175,23 @@ def test_chromium_renders_tables_and_figures(toy, tmp_path):
     original = (toy["a"] / "leaderboard.html").read_text().split('<table id="task0"')[1].split("</tbody>")[0]
     assert [float(v) for v in re.findall(r'<tr><td>[^<]*</td><td>[^<]*</td><td>[^<]*</td><td data-v="([^"]+)"',
                                          original)] != scores  # the script did reorder the rows
+
+
+def test_per_task_pretrained_score_and_improvement(toy):
+    """The per-task table puts the pretrained score (env step 0) and each cell's mean improvement over it
+    beside the final score, each with its CI, computed from the rows independently here."""
+    csv = pd.read_csv(toy["a"] / "aggregates.csv")
+    df = _toy_table()
+    ok = df[df["status"] == "ok"].sort_values(["trial_id", "eval_index"])
+    first = ok.groupby("trial_id").head(1).set_index("trial_id")["normalized_score"]
+    last = ok.groupby("trial_id").tail(1).set_index("trial_id")
+    for (task, method), g in last.groupby(["task", "method"]):
+        start = first[g.index].to_numpy()
+        gain = g["normalized_score"].to_numpy() - start
+        rows = csv[(csv["task"] == task) & (csv["method"] == method)].set_index("section")
+        assert rows.loc["per_task_pretrained", "estimate"] == pytest.approx(start.mean())
+        assert rows.loc["per_task_improvement", "estimate"] == pytest.approx(gain.mean())
+        assert rows.loc["per_task_improvement", "ci_low"] <= gain.mean() + 1e-9 <= rows.loc[
+            "per_task_improvement", "ci_high"] + 2e-9
+    md = (toy["a"] / "leaderboard.md").read_text()
+    assert "pretrained (step 0) [95% CI]" in md and "improvement [95% CI]" in md and "optimizer steps" in md
