@@ -12,10 +12,9 @@ import numpy as np
 import pytest
 import torch
 
-from bench.config import get_budget
-from bench.registry import SUITES
 from suites.base import ChunkStep, ChunkVecEnv, GymChunkVecEnv, ObsHistory, state_from_tensors, state_to_tensors
 from suites.toy import ToySuite
+from tests.test_suites_real import _suite as _real_suite
 
 FIELDS = ("obs", "reward", "terminated", "truncated", "final_obs", "success", "steps")
 
@@ -158,14 +157,6 @@ def test_object_state_roundtrip_keeps_views_and_types():
     assert np.array_equal(b.cache["x"], np.ones(2)) and b.extra == (1, "s")
 
 
-def _real_suite(name: str):
-    suite = SUITES.get(name)()
-    try:
-        suite.check_available()
-    except Exception as exc:  # an optional simulator that is not installed
-        pytest.skip(str(exc))
-    suite.budget(get_budget("smoke"))  # gym: the tiny smoke expert
-    return suite
 
 
 # (suite, task, chunks before the snapshot, chunks after it): the window after it crosses an episode
