@@ -8,7 +8,7 @@ import math
 from pathlib import Path
 from typing import Any
 
-from bench.trial import TrialSpec, trial_config
+from bench.trial import TrialSpec, next_eval_after, trial_config
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -23,8 +23,7 @@ def schedule(env_steps: int, per_iteration: int, eval_every: int) -> tuple[int, 
         steps = min(steps + per_iteration, env_steps)
         if steps >= next_eval or steps >= env_steps:
             points += 1
-            while next_eval <= steps:
-                next_eval += eval_every
+            next_eval = next_eval_after(steps, next_eval, eval_every)
     return iterations, points
 
 

@@ -179,17 +179,16 @@ def _fit(policy, normalizer, episodes, spec, cfg: PretrainConfig, steps: int, se
                 checks_without_gain += 1
                 if checks_without_gain >= cfg.patience:
                     break
-    final = _eval_loss(ema, *held, seed) if held is not None else math.inf
-    if best[2] is not None and best[0] < final:
+    kept_loss, kept_step = (_eval_loss(ema, *held, seed) if held is not None else math.inf), step
+    if best[2] is not None and best[0] < kept_loss:
         ema.load_state_dict(best[2])
-    else:
-        best = (final, step, None)
+        kept_loss, kept_step = best[0], best[1]
     policy.load_state_dict(ema.state_dict())
     policy.nfe = 0
-    info = {"bc_steps": step, "bc_steps_cap": steps, "kept_step": best[1], "stopped_early": step < steps,
+    info = {"bc_steps": step, "bc_steps_cap": steps, "kept_step": kept_step, "stopped_early": step < steps,
             "train_loss": float(_eval_loss(policy, obs, chunks, seed))}
     if held is not None:
-        info["heldout_loss"] = float(_eval_loss(policy, *held, seed))
+        info["heldout_loss"] = kept_loss  # measured on these very weights with the same fixed noise
     policy.nfe = 0
     return info
 

@@ -25,7 +25,7 @@ from bench.registry import METHODS, SUITES
 from bench.rollout import Counters, evaluate
 from bench.seeding import derive_seed, seed_everything
 from methods.base import TrialContext
-from suites.base import ObsHistory, stacked_spec, state_from_tensors, state_to_tensors
+from suites.base import ObsHistory, map_leaves, stacked_spec, state_from_tensors, state_to_tensors
 
 TIMING_COLUMNS = ("wall_s", "eval_s", "finished_at")  # the only columns that differ between identical runs
 VOLATILE_COLUMNS = TIMING_COLUMNS + ("attempts",)  # ... and between runs where Ray lost a worker
@@ -176,8 +176,8 @@ def _build(spec: TrialSpec):
         policy = build_policy(method_cls.policy, settings, env_spec)
         # raw observations, as a standard PPO: dividing gym's by the fixed obs box (10) kept PPO from
         # scratch at a third of SB3's Hopper return (docs/ppo-scratch-vs-sb3.md)
-        ones = (1.0,) * env_spec.obs_dim
-        normalizer = Normalizer.from_bounds(tuple(-x for x in ones), ones, env_spec.act_dim)
+        d = env_spec.obs_dim
+        normalizer = Normalizer.from_bounds((-1.0,) * d, (1.0,) * d, env_spec.act_dim)
         pre_info = {"init": "scratch", "observations": "raw"}
     else:
         policy, normalizer, pre_info = pretrain(
@@ -272,8 +272,7 @@ def _run(spec: TrialSpec, t0: float):
             raise FloatingPointError(f"non-finite {', '.join(bad)} at iteration {iteration}")
         if counters.env_steps >= next_eval or counters.env_steps >= budget.env_steps:
             evaluate_now(iteration, metrics)
-            while next_eval <= counters.env_steps:
-                next_eval += budget.eval_every
+            next_eval = next_eval_after(counters.env_steps, next_eval, budget.eval_every)
             if ckpt:
                 save_checkpoint(ckpt, method, ctx, records, next_eval, iteration, nfe_eval, time.perf_counter() - t0)
     env.close(), eval_env.close()
@@ -281,6 +280,13 @@ def _run(spec: TrialSpec, t0: float):
             "pretrain": pre_info, "eval_rule": suite.eval_rule, "budget_spec": asdict(budget),
             "resume_exact": resume_exact}
     return records, meta, (None if saved is None else saved["counters"]["env_steps"])
+
+
+def next_eval_after(env_steps: int, next_eval: int, eval_every: int) -> int:
+    """The first evaluation threshold past env_steps (thresholds are multiples of eval_every)."""
+    while next_eval <= env_steps:
+        next_eval += eval_every
+    return next_eval
 
 
 def checkpoint_path(spec: TrialSpec, chash: str) -> Path | None:
@@ -299,20 +305,9 @@ def save_checkpoint(path: Path, method, ctx, records, next_eval, iteration, nfe_
              "training": state_to_tensors(ctx.training_state())}
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    torch.save(_python_scalars(state), tmp)
+    # numpy scalars -> Python numbers: torch.load(weights_only=True) reads tensors, containers, scalars
+    torch.save(map_leaves(state, lambda v: v.item() if isinstance(v, np.generic) else v), tmp)
     os.replace(tmp, path)
-
-
-def _python_scalars(obj: Any) -> Any:
-    """numpy scalars -> Python numbers, recursively: a checkpoint holds only what torch.load(weights_only=True)
-    reads (tensors, Python containers and scalars)."""
-    if isinstance(obj, np.generic):
-        return obj.item()
-    if isinstance(obj, dict):
-        return {k: _python_scalars(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return type(obj)(_python_scalars(v) for v in obj)
-    return obj
 
 
 def load_checkpoint(path: Path, method, ctx) -> dict | None:

@@ -125,11 +125,18 @@ class Method:
     def act(self, obs: torch.Tensor, deterministic: bool = True) -> torch.Tensor:
         """Evaluation actions (normalized chunks). The harness's protocol: diffusion policies sample
         with DDPM over all K steps (natural std floored at 1e-3, no noise at the last step),
-        Gaussian policies act with their mean. A method overrides this only when its fine-tuned
-        policy is a different sampler (e.g. Neighbor GRPO's ODE); the README says so."""
+        Gaussian policies act with their mean. A method that fine-tunes another sampler returns it
+        from `eval_sampler_config` (MixGRPO's and Neighbor GRPO's ODE; the README says so) and
+        overrides `act` only when evaluation needs more (DPPO's frozen early steps)."""
         if self.policy == "diffusion":
-            return self.ctx.policy.sample(obs, EVAL_SAMPLER, train=False, generator=self.ctx.generator).actions
+            return self.ctx.policy.sample(obs, self.eval_sampler_config(), train=False,
+                                          generator=self.ctx.generator).actions
         return self.ctx.policy.sample(obs, self.ctx.generator, deterministic)[0]
+
+    def eval_sampler_config(self) -> SamplerConfig:
+        """The diffusion sampler `act` evaluates with (named by `eval_sampler`); methods that fine-tune
+        another sampler (the ODE of MixGRPO and Neighbor GRPO) return theirs."""
+        return EVAL_SAMPLER
 
     def state_dict(self) -> dict[str, Any]:
         """Everything needed to resume fine-tuning, collected generically: every attribute that has

@@ -82,11 +82,10 @@ class MixGRPO(GRPO):
             raise ValueError(f"window_size must be in [1, {S - 1}] (never the last step), got {cfg.window_size}")
         self.window_seed = derive_seed(ctx.suite.name, ctx.task, ctx.seed, "mix-window")
         self.tau = cfg.window_tau or max(1, round(PAPER_TAU_FRACTION * self.planned_iterations()))
-        self.eval_sampler_config = SamplerConfig("ode", cfg.sampler_steps)
 
-    def act(self, obs, deterministic=True):
-        """Evaluates the sampler it fine-tunes outside the window: the deterministic ODE over all steps."""
-        return self.actor.sample(obs, self.eval_sampler_config, train=False, generator=self.ctx.generator).actions
+    def eval_sampler_config(self):
+        """The sampler it fine-tunes outside the window: the deterministic ODE over all steps."""
+        return SamplerConfig("ode", self.cfg.sampler_steps)
 
     def sampling_plan(self):
         cfg = self.cfg

@@ -72,9 +72,9 @@ class NeighborGRPO(GroupMethod):
         self.opt = torch.optim.Adam(self.actor.net.parameters(), lr=cfg.actor_lr)
         self.iteration = 0
 
-    def act(self, obs, deterministic=True):
-        """Evaluates the policy it fine-tunes: the deterministic ODE sampler (not the harness's DDPM)."""
-        return self.actor.sample(obs, self.sampler, train=False, generator=self.ctx.generator).actions
+    def eval_sampler_config(self):
+        """The sampler it fine-tunes: the deterministic ODE (not the harness's DDPM)."""
+        return self.sampler
 
     def _policy_fn(self, obs):
         base = torch.randn(self.cfg.n_groups, *self.actor.shape, generator=self.ctx.generator)

@@ -87,32 +87,39 @@ class ChunkVecEnv(ABC):
         pass
 
 
+def map_leaves(obj: Any, fn) -> Any:
+    """fn applied to every leaf of nested dicts / lists / tuples (containers keep their type)."""
+    if isinstance(obj, dict):
+        return {k: map_leaves(v, fn) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return type(obj)(map_leaves(v, fn) for v in obj)
+    return fn(obj)
+
+
+def _to_tensor(leaf: Any) -> Any:
+    import torch
+
+    if isinstance(leaf, (np.ndarray, np.generic)):
+        arr = np.asarray(leaf)  # a C-contiguous native-byte-order copy (np.ascontiguousarray makes 0-d 1-d)
+        return torch.from_numpy(np.array(arr, dtype=arr.dtype.newbyteorder("="), order="C", copy=True))
+    return leaf
+
+
+def _to_array(leaf: Any) -> Any:
+    import torch
+
+    return leaf.detach().cpu().numpy() if isinstance(leaf, torch.Tensor) else leaf
+
+
 def state_to_tensors(obj: Any) -> Any:
     """Checkpoint form of a get_state() snapshot: numpy arrays (and numpy scalars, as 0-d tensors)
     -> torch tensors (copies), recursively through dicts/lists/tuples; other leaves are kept."""
-    import torch
-
-    if isinstance(obj, (np.ndarray, np.generic)):
-        arr = np.asarray(obj)  # a C-contiguous native-byte-order copy (np.ascontiguousarray makes 0-d 1-d)
-        return torch.from_numpy(np.array(arr, dtype=arr.dtype.newbyteorder("="), order="C", copy=True))
-    if isinstance(obj, dict):
-        return {k: state_to_tensors(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return type(obj)(state_to_tensors(v) for v in obj)
-    return obj
+    return map_leaves(obj, _to_tensor)
 
 
 def state_from_tensors(obj: Any) -> Any:
     """Inverse of `state_to_tensors`: torch tensors -> numpy arrays (numpy scalars come back 0-d)."""
-    import torch
-
-    if isinstance(obj, torch.Tensor):
-        return obj.detach().cpu().numpy()
-    if isinstance(obj, dict):
-        return {k: state_from_tensors(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return type(obj)(state_from_tensors(v) for v in obj)
-    return obj
+    return map_leaves(obj, _to_array)
 
 
 def stacked_spec(spec: EnvSpec) -> EnvSpec:
