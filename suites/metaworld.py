@@ -61,10 +61,40 @@ def reset_to(env, tasks: tuple, state_id: int) -> np.ndarray:
     return env.reset()[0]
 
 
+def touching_object(env, object_geom_id: int) -> bool:
+    """Meta-World's `SawyerXYZEnv.touching_object` with the contact scan vectorized: the same contacts,
+    their forces summed in the same order, so the same bool bit for bit (a test compares whole
+    trajectories). Meta-World's Python loop over `data.contact` was a quarter of every env step."""
+    contacts, data = env.data.contact, env.data
+    g1, g2, addr = contacts.geom1, contacts.geom2, contacts.efc_address
+    on_object = (g1 == object_geom_id) | (g2 == object_geom_id)
+    forces = []
+    for pad in ("leftpad_geom", "rightpad_geom"):
+        pad_id = data.geom(pad).id
+        forces.append(sum(data.efc_force[a] for a in addr[on_object & ((g1 == pad_id) | (g2 == pad_id))]))
+    return 0 < forces[0] and 0 < forces[1]
+
+
+def use_fast_contacts(enabled: bool = True) -> None:
+    """Install (or, for the equality test, remove) the vectorized `touching_object` on Meta-World's
+    base env class. Installed once per process by the first env built."""
+    from metaworld.sawyer_xyz_env import SawyerXYZEnv
+
+    if not hasattr(SawyerXYZEnv, "_loop_touching_object"):
+        SawyerXYZEnv._loop_touching_object = SawyerXYZEnv.touching_object
+    SawyerXYZEnv.touching_object = touching_object if enabled else SawyerXYZEnv._loop_touching_object
+
+
+@cache
+def _install_fast_contacts() -> None:
+    use_fast_contacts(True)
+
+
 def _make(task: str, seed: int):
     import gymnasium as gym
     import metaworld  # noqa: F401 - registers the Meta-World ids
 
+    _install_fast_contacts()
     return gym.make("Meta-World/MT1", env_name=task, seed=seed, disable_env_checker=True)
 
 

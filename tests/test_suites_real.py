@@ -136,3 +136,34 @@ def test_smoke_trial_end_to_end(name):
     assert len(records) >= 2 and records[-1]["env_steps"] > 0
     for r in records:
         assert np.isfinite(r["normalized_score"]) and 0.0 <= r["success_rate"] <= 1.0
+
+
+@pytest.mark.parametrize("task", ["pick-place-v3", "push-v3"])
+def test_metaworld_vectorized_contacts_leave_trajectories_bit_identical(task):
+    """The vectorized `touching_object` must give Meta-World's own rewards, observations and infos
+    bit for bit: the same noisy expert trajectory with Meta-World's loop and with ours."""
+    pytest.importorskip("metaworld")
+    from metaworld.policies import ENV_POLICY_MAP
+
+    from suites import metaworld as mw
+
+    def trajectory(fast: bool) -> list:
+        mw.use_fast_contacts(fast)
+        env, tasks, rng = mw._make(task, 0), mw._train_tasks(task), np.random.default_rng(1)
+        expert, out = ENV_POLICY_MAP[task](), []
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            for state_id in range(3):
+                obs = mw.reset_to(env, tasks, state_id)
+                for _ in range(300):
+                    a = np.clip(expert.get_action(obs) + rng.normal(0, 0.3, 4), -1, 1)
+                    obs, r, _, _, info = env.step(a)
+                    touching = env.unwrapped.touching_main_object
+                    out.append((obs.tobytes(), r, info["success"], info["grasp_reward"], touching))
+        env.close()
+        return out
+
+    loop, fast = trajectory(False), trajectory(True)
+    mw.use_fast_contacts(True)
+    assert 0 < sum(step[4] for step in loop) < len(loop), "both contact outcomes must occur"
+    assert loop == fast
