@@ -93,6 +93,12 @@ def run_perf(suite_name: str, tasks: list[str], methods: list[str], budget: str 
     suite = SUITES.get(suite_name)()
     out: dict[str, Any] = {"suite": suite_name, "budget": budget, "threads": 1, "ceilings": {}, "methods": []}
     for task in tasks:
+        for name, switch in suite.speedups().items():
+            off, on = _with_switch(switch, False, suite, task), _with_switch(switch, True, suite, task)
+            out.setdefault("speedups", []).append({"task": task, "speedup": name, "off_env_steps_per_s": off,
+                                                   "on_env_steps_per_s": on, "ratio": on / off})
+            log(f"{suite_name}/{task}: {name}: env ceiling {off:,.0f} -> {on:,.0f} env steps/s "
+                f"({on / off:.2f}x, 16 envs)")
         for m in methods:
             # the ceiling is measured right before each method, with that method's number of envs: this
             # machine's speed drifts by up to ~20% over minutes, so a ratio only holds for adjacent runs
@@ -109,6 +115,14 @@ def run_perf(suite_name: str, tasks: list[str], methods: list[str], budget: str 
             out["methods"].append(row)
             log(format_row(row))
     return out
+
+
+def _with_switch(switch, enabled: bool, suite, task: str) -> float:
+    switch(enabled)
+    try:
+        return env_ceiling(suite, task, 16)
+    finally:
+        switch(True)
 
 
 def format_row(r: dict[str, Any]) -> str:

@@ -284,6 +284,11 @@ class Suite(ABC):
         """Suite-wide policy architecture settings (shared by every method, part of the cache key)."""
         return {}
 
+    def speedups(self) -> dict[str, Callable[[bool], None]]:
+        """Bit-identical speed-ups this suite installs, by name, each a switch(enabled): `bench perf`
+        measures the env ceiling with each off and on in the same run."""
+        return {}
+
     # Per budget name, the fields this suite sets (episode lengths differ: env steps, evaluation points and
     # rollout sizes are chosen so that every method runs >= 10 iterations at quick, >= 50 at standard).
     budget_overrides: ClassVar[dict[str, dict[str, Any]]] = {}

@@ -75,26 +75,27 @@ def touching_object(env, object_geom_id: int) -> bool:
     return 0 < forces[0] and 0 < forces[1]
 
 
+_contacts_chosen = False
+
+
 def use_fast_contacts(enabled: bool = True) -> None:
     """Install (or, for the equality test, remove) the vectorized `touching_object` on Meta-World's
-    base env class. Installed once per process by the first env built."""
+    base env class. The first env built installs it unless a switch was set before."""
+    global _contacts_chosen
     from metaworld.sawyer_xyz_env import SawyerXYZEnv
 
+    _contacts_chosen = True
     if not hasattr(SawyerXYZEnv, "_loop_touching_object"):
         SawyerXYZEnv._loop_touching_object = SawyerXYZEnv.touching_object
     SawyerXYZEnv.touching_object = touching_object if enabled else SawyerXYZEnv._loop_touching_object
-
-
-@cache
-def _install_fast_contacts() -> None:
-    use_fast_contacts(True)
 
 
 def _make(task: str, seed: int):
     import gymnasium as gym
     import metaworld  # noqa: F401 - registers the Meta-World ids
 
-    _install_fast_contacts()
+    if not _contacts_chosen:
+        use_fast_contacts(True)
     return gym.make("Meta-World/MT1", env_name=task, seed=seed, disable_env_checker=True)
 
 
@@ -130,6 +131,9 @@ class MetaWorldSuite(Suite):
         # DEMOS_PER_TASK demos under every budget; smoke also evaluates one batch of 10 envs only.
         budget = replace(super().budget(budget), demo_episodes=DEMOS_PER_TASK)
         return replace(budget, eval_episodes=10) if budget.name == "smoke" else budget
+
+    def speedups(self):
+        return {"vectorized contact scan": use_fast_contacts}
 
     def make_env(self, task, n_envs, seed):
         self.check_available()
