@@ -16,6 +16,8 @@ from typing import TypeVar
 import numpy as np
 import torch
 
+from bench.progress import note
+
 T = TypeVar("T")
 
 @dataclass
@@ -60,7 +62,10 @@ def load_or_build(path: Path, load: Callable[[Path], T], build: Callable[[Path],
                 os.replace(path, aside)
                 print(f"bench: warning: {what} cache entry {path} is corrupt ({type(exc).__name__}); "
                       f"moved to {aside.name} and rebuilt", file=sys.stderr, flush=True)
+        note(f"building {what} (cached for later trials)")
+        t0 = time.perf_counter()
         build(path)
+        note(f"built {what} in {time.perf_counter() - t0:.0f} s")
         return load(path)
 
 

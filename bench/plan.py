@@ -5,10 +5,11 @@ from __future__ import annotations
 
 import json
 import math
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from bench.trial import TrialSpec, next_eval_after, trial_config
+from bench.trial import TrialSpec, next_eval_after, pretrain_args, trial_config
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -41,43 +42,81 @@ def trial_plan(spec: TrialSpec) -> dict[str, Any]:
             "eval_points": points, "eval_episodes": budget.eval_episodes}
 
 
-def measured_speeds(dirs: list[Path]) -> dict[tuple[str, str], float]:
-    """(suite, method) -> median env steps per wall second of finished trials (training, evaluations
-    and cached-or-not pretraining included) in the given results directories."""
+@dataclass
+class MeasuredCosts:
+    """From finished trials: (suite, method) -> median env steps per wall second of a trial without
+    the pretraining it built (training and evaluations included); (suite, family) -> median seconds
+    to build a shared pretrained policy."""
+
+    speeds: dict[tuple[str, str], float] = field(default_factory=dict)
+    pretrain_s: dict[tuple[str, str], float] = field(default_factory=dict)
+
+
+def measured_costs(dirs: list[Path]) -> MeasuredCosts:
     import numpy as np
     import pandas as pd
 
     from bench import results as res
 
     rates: dict[tuple[str, str], list[float]] = {}
+    builds: dict[tuple[str, str], list[float]] = {}
     for d in dirs:
         try:  # any schema version: only these columns are read
             df = pd.read_parquet(Path(d) / res.RESULTS_FILE, columns=["suite", "method", "trial_id", "status",
-                                                                      "eval_index", "env_steps", "wall_s"])
-        except Exception:  # missing or unreadable: no speeds from it
+                                                                      "eval_index", "env_steps", "wall_s", "meta"])
+        except Exception:  # missing or unreadable: no costs from it
             continue
         ok = df[df["status"] == "ok"]
-        for (suite, method), g in ok.groupby(["suite", "method"]):
-            last = g.sort_values("eval_index").groupby("trial_id").tail(1)
-            rates.setdefault((suite, method), []).extend(
-                float(r.env_steps) / float(r.wall_s) for r in last.itertuples() if r.wall_s > 0)
-    return {k: float(np.median(v)) for k, v in rates.items() if v}
+        last = ok.sort_values("eval_index").groupby("trial_id").tail(1)
+        for r in last.itertuples():
+            pre = json.loads(r.meta or "{}").get("pretrain", {})
+            built_s = pre.get("build_s", 0.0) if pre.get("built_by_this_trial") else 0.0
+            if r.wall_s - built_s > 0:
+                rates.setdefault((r.suite, r.method), []).append(float(r.env_steps) / (r.wall_s - built_s))
+            if "build_s" in pre:
+                builds.setdefault((r.suite, pre.get("family", "")), []).append(pre["build_s"])
+    return MeasuredCosts({k: float(np.median(v)) for k, v in rates.items()},
+                         {k: float(np.median(v)) for k, v in builds.items()})
+
+
+def pending_pretraining(grid: list[TrialSpec], costs: MeasuredCosts) -> list[dict[str, Any]]:
+    """The shared pretrained policies the grid needs that are not in the cache yet, each with its
+    estimated build seconds (None when none was measured for its suite and family)."""
+    from bench.pretrain import pretrained_entry
+
+    out, seen = [], set()
+    for spec in grid:
+        args = pretrain_args(spec)
+        suite, family = args[0], args[3]
+        if getattr(trial_config(spec)[3], "init", "pretrained") == "scratch":
+            continue
+        key, path = pretrained_entry(*args)
+        if key in seen or path.exists():
+            continue
+        seen.add(key)
+        out.append({"suite": spec.suite, "task": spec.task, "seed": spec.seed, "family": family, "cache_key": key,
+                    "path": str(path), "estimated_s": costs.pretrain_s.get((suite.name, family))})
+    return out
 
 
 def plan(grid: list[TrialSpec], results_dir: Path, workers: int) -> dict[str, Any]:
-    """The whole sweep: per-trial plans with estimated seconds, and the total wall time on `workers`."""
+    """The whole sweep: per-trial plans with estimated seconds, the pretrained policies still to build,
+    and the total wall time on `workers` (trials plus builds, spread over the workers)."""
     refs = sorted((REPO / "results").glob("reference-*")) if (REPO / "results").is_dir() else []
-    speeds = measured_speeds([Path(results_dir), *refs])
+    costs = measured_costs([Path(results_dir), *refs])
     trials, total, unknown = [], 0.0, 0
     for spec in grid:
         p = trial_plan(spec)
-        rate = speeds.get((spec.suite, spec.method))
+        rate = costs.speeds.get((spec.suite, spec.method))
         p["estimated_s"] = None if rate is None else round(p["env_steps"] / rate, 1)
         total += p["estimated_s"] or 0.0
         unknown += rate is None
         trials.append(p)
-    return {"trials": trials, "workers": workers, "estimated_wall_s": round(total / max(workers, 1), 1),
-            "trials_without_speed": unknown}
+    builds = pending_pretraining(grid, costs)
+    total += sum(b["estimated_s"] or 0.0 for b in builds)
+    return {"trials": trials, "pretraining": builds, "workers": workers,
+            "estimated_wall_s": round(total / max(workers, 1), 1), "trials_without_speed": unknown,
+            "pretraining_without_estimate": sum(b["estimated_s"] is None for b in builds)}
 
 
 def format_plan(out: dict[str, Any]) -> str:
@@ -90,8 +129,12 @@ def format_plan(out: dict[str, Any]) -> str:
                      f"{p['eval_points']:>5d} {est:>7s}")
     tail = (f"{len(out['trials'])} trials; estimated wall time {out['estimated_wall_s']:,.0f} s "
             f"on {out['workers']} workers")
+    if out["pretraining"]:
+        tail += f", including {len(out['pretraining'])} shared pretrained policies to build"
     if out["trials_without_speed"]:
         tail += f" ({out['trials_without_speed']} trials without a measured speed are not counted)"
+    if out["pretraining_without_estimate"]:
+        tail += f" ({out['pretraining_without_estimate']} pretraining builds without a measured time are not counted)"
     return "\n".join(lines + [tail, "dry run: nothing was run or written"])
 
 

@@ -9,7 +9,9 @@ from __future__ import annotations
 import copy
 import math
 import os
+import time
 from dataclasses import asdict, dataclass, fields, replace
+from pathlib import Path
 from typing import Any, ClassVar
 
 import numpy as np
@@ -19,6 +21,7 @@ from bench.config import apply_overrides, stable_hash
 from bench.data import Normalizer, cache_dir, chunk_dataset, demo_quality, load_episodes, load_or_build, save_episodes
 from bench.policies.diffusion import DiffusionConfig, DiffusionPolicy
 from bench.policies.gaussian import GaussianConfig, GaussianPolicy
+from bench.progress import Ticker, note
 from bench.seeding import derive_seed
 
 
@@ -95,12 +98,30 @@ def build_policy(family: str, settings: PolicySettings, spec) -> torch.nn.Module
     return GaussianPolicy(settings.gaussian, *dims)
 
 
-def get_demos(suite, task: str, n_episodes: int):
-    """Demos for (suite, task), deterministic and shared by every seed and method; cached."""
+def demo_entry(suite, task: str, n_episodes: int) -> tuple[dict, str, Path]:
+    """-> (provenance, content key, cache path) of (suite, task)'s demos; builds nothing."""
     seed = derive_seed(suite.name, task, "demos")
     prov = {"suite": suite.name, "task": task, "episodes": n_episodes, "seed": seed, **suite.demo_provenance(task)}
     key = stable_hash(prov)
-    path = cache_dir() / "demos" / suite.name / task / f"{key}.npz"
+    return prov, key, cache_dir() / "demos" / suite.name / task / f"{key}.npz"
+
+
+def pretrained_entry(suite, task: str, spec, family: str, settings: PolicySettings, steps: int, n_demos: int,
+                     seed: int, device: str = "cpu") -> tuple[str, Path]:
+    """-> (cache key, cache path) of the pretrained policy `pretrain` returns for these arguments;
+    builds nothing (`bench run --dry-run` tells cached entries from ones to build)."""
+    key_obj = {"suite": suite.name, "task": task, "demos": demo_entry(suite, task, n_demos)[1], "family": family,
+               "steps": steps, "seed": seed, "spec": asdict(spec), "settings": settings.as_key()}
+    if device != "cpu":
+        key_obj["device"] = torch.device(device).type
+    key = stable_hash(key_obj)
+    return key, cache_dir() / "policies" / suite.name / task / f"{family}-{key}.pt"
+
+
+def get_demos(suite, task: str, n_episodes: int):
+    """Demos for (suite, task), deterministic and shared by every seed and method; cached."""
+    prov, key, path = demo_entry(suite, task, n_episodes)
+    seed = prov["seed"]
 
     def build(p):
         episodes = suite.demos(task, n_episodes, seed)
@@ -115,12 +136,7 @@ def pretrain(suite, task: str, spec, family: str, settings: PolicySettings, step
     policy's network is fitted on `device`; what is cached and returned lives on the CPU (a GPU-fitted
     policy is cached under its own key: its weights differ from the CPU fit's in the last bits)."""
     episodes, demo_key = get_demos(suite, task, n_demos)
-    key_obj = {"suite": suite.name, "task": task, "demos": demo_key, "family": family, "steps": steps,
-               "seed": seed, "spec": asdict(spec), "settings": settings.as_key()}
-    if device != "cpu":
-        key_obj["device"] = torch.device(device).type
-    key = stable_hash(key_obj)
-    path = cache_dir() / "policies" / suite.name / task / f"{family}-{key}.pt"
+    key, path = pretrained_entry(suite, task, spec, family, settings, steps, n_demos, seed, device)
     with torch.random.fork_rng():  # initial weights depend on the pretraining seed only, never on the caller
         torch.manual_seed(seed)
         policy = build_policy(family, settings, spec)
@@ -132,21 +148,27 @@ def pretrain(suite, task: str, spec, family: str, settings: PolicySettings, step
         normalizer.load_state_dict(blob["normalizer"])
         return blob["info"]
 
+    what = f"{suite.name}/{task} pretrained {family} policy"
+
     def build(p):
+        t0 = time.perf_counter()
         policy.to_device(device)
-        info = _fit(policy, normalizer, episodes, spec, settings.pretrain, steps, seed)
+        info = _fit(policy, normalizer, episodes, spec, settings.pretrain, steps, seed,
+                    f"{suite.name}/{task} {family} policy (seed {seed})")
         policy.to_device("cpu")
+        info["build_s"] = time.perf_counter() - t0
         info["device"] = torch.device(device).type
         info.update(cache_key=key, demo_key=demo_key, demo_quality=demo_quality(episodes))
         tmp = p.with_suffix(f".tmp{os.getpid()}")
         torch.save({"policy": policy.state_dict(), "normalizer": normalizer.state_dict(), "info": info}, tmp)
         os.replace(tmp, p)
 
-    info = load_or_build(path, load, build, f"{suite.name}/{task} pretrained {family} policy")
-    return policy, normalizer, info
+    built = []
+    info = load_or_build(path, load, lambda p: (build(p), built.append(True)), what)
+    return policy, normalizer, {**info, "family": family, "built_by_this_trial": bool(built)}
 
 
-def _fit(policy, normalizer, episodes, spec, cfg: PretrainConfig, steps: int, seed: int) -> dict:
+def _fit(policy, normalizer, episodes, spec, cfg: PretrainConfig, steps: int, seed: int, what: str = "") -> dict:
     """Behaviour cloning for at most `steps` gradient steps (see PretrainConfig for early stopping);
     the policy ends with the kept EMA weights. -> info (steps run, best step, losses)."""
     gen = torch.Generator().manual_seed(seed)
@@ -158,6 +180,7 @@ def _fit(policy, normalizer, episodes, spec, cfg: PretrainConfig, steps: int, se
     policy.train()
     best = (math.inf, 0, None)  # (held-out loss, step, EMA state)
     checks_without_gain, step = 0, 0
+    ticker, detail = Ticker(f"pretraining {what}", steps, "BC steps (the cap; early stopping may end it)"), ""
     while step < steps:
         lr = cfg.lr_min + 0.5 * (cfg.lr - cfg.lr_min) * (1 + math.cos(math.pi * step / max(steps, 1)))
         for g in opt.param_groups:
@@ -179,12 +202,16 @@ def _fit(policy, normalizer, episodes, spec, cfg: PretrainConfig, steps: int, se
                 checks_without_gain += 1
                 if checks_without_gain >= cfg.patience:
                     break
+            detail = f"held-out loss {h:.4f}, best {best[0]:.4f} at step {best[1]:,}"
+        ticker.tick(step, detail)
     kept_loss, kept_step = (_eval_loss(ema, *held, seed) if held is not None else math.inf), step
     if best[2] is not None and best[0] < kept_loss:
         ema.load_state_dict(best[2])
         kept_loss, kept_step = best[0], best[1]
     policy.load_state_dict(ema.state_dict())
     policy.nfe = 0
+    note(f"pretraining {what}: {'stopped early at' if step < steps else 'ran its cap of'} {step:,} BC steps "
+         f"in {time.perf_counter() - ticker.t0:.0f} s, kept the EMA weights of step {kept_step:,}")
     info = {"bc_steps": step, "bc_steps_cap": steps, "kept_step": kept_step, "stopped_early": step < steps,
             "train_loss": float(_eval_loss(policy, obs, chunks, seed))}
     if held is not None:

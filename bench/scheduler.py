@@ -9,7 +9,7 @@ import signal
 import subprocess
 import threading
 import time
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
@@ -103,18 +103,37 @@ class StopRequest:
 
 @dataclass
 class Progress:
+    """The sweep's progress line. The ETA comes from the plan (`bench.plan`: each trial's seconds from
+    measured speeds, plus the shared pretrained policies still to build), scaled by how the finished
+    work compared with its estimate; without estimates, from the mean seconds per finished trial."""
+
     total: int
     done: int = 0
     failed: int = 0
     running: int = 0
     t0: float = 0.0
+    workers: int = 1
+    estimates: dict[str, float | None] = field(default_factory=dict)  # trial label -> seconds
+    builds: list[tuple[Path, float | None]] = field(default_factory=list)  # cache entry, seconds
+    finished: list[str] = field(default_factory=list)
+
+    def eta(self) -> float:
+        elapsed = time.time() - self.t0
+        left = [self.estimates.get(k) for k in self.estimates if k not in self.finished]
+        pending = [s for p, s in self.builds if not p.exists()]
+        if not self.estimates or None in left or any(s is None for _, s in self.builds):
+            return elapsed / max(len(self.finished), 1) * (self.total - len(self.finished))
+        built = sum(s for p, s in self.builds if p.exists())
+        spent = sum(self.estimates[k] or 0.0 for k in self.finished) + built
+        scale = min(max(elapsed * self.workers / spent, 0.25), 4.0) if spent > 0 else 1.0
+        return (sum(left) + sum(pending)) * scale / self.workers
 
     def line(self, label: str, status: str, secs: float) -> str:
+        self.finished.append(label)
         finished = self.done + self.failed
-        rate = (time.time() - self.t0) / max(finished, 1)
-        eta = rate * (self.total - finished)
+        self.running = min(self.workers, self.total - finished)
         return (f"[{finished}/{self.total} | {self.done} ok, {self.failed} failed, {self.running} running | "
-                f"ETA {eta:,.0f}s] {label} {status} ({secs:.1f}s)")
+                f"ETA {self.eta():,.0f}s] {label} {status} ({secs:.1f}s)")
 
 
 def run_sweep(grid: list[TrialSpec], results_dir: Path, scheduler: str = "ray", workers: int | None = None,
@@ -133,7 +152,7 @@ def run_sweep(grid: list[TrialSpec], results_dir: Path, scheduler: str = "ray", 
         if not todo:
             return {"total": len(grid), "ran": 0, "failed": 0, "failed_trials": []}
         rev = git_revision()
-        prog = Progress(len(todo), t0=time.time())
+        prog = _progress(todo, results_dir, 1 if scheduler == "serial" else (workers or os.cpu_count() or 1))
 
         failed_trials: list[str] = []
 
@@ -144,7 +163,6 @@ def run_sweep(grid: list[TrialSpec], results_dir: Path, scheduler: str = "ray", 
                 failed_trials.append(result["spec"].label)
             prog.done += ok
             prog.failed += not ok
-            prog.running = max(prog.running - 1, 0)
             stamp = datetime.now(UTC).isoformat(timespec="seconds")
             table = res.merge(table, res.records_to_frame(result, hashes[result["spec"]], stamp))
             res.write(results_dir, table)
@@ -178,6 +196,18 @@ def run_sweep(grid: list[TrialSpec], results_dir: Path, scheduler: str = "ray", 
         return {"total": len(grid), "ran": prog.done + prog.failed, "failed": prog.failed,
                 "failed_trials": failed_trials, "stopped_by": stop.signum,
                 "not_run": len(todo) - prog.done - prog.failed}
+
+
+def _progress(todo: list[TrialSpec], results_dir: Path, workers: int) -> Progress:
+    from bench.plan import plan
+
+    try:
+        p = plan(todo, results_dir, workers)
+        estimates = {f"{t['suite']}/{t['task']}/{t['method']}/seed{t['seed']}": t["estimated_s"] for t in p["trials"]}
+        builds = [(Path(b["path"]), b["estimated_s"]) for b in p["pretraining"]]
+    except Exception:  # an estimate must never stop a sweep
+        estimates, builds = {}, []
+    return Progress(len(todo), t0=time.time(), workers=workers, estimates=estimates, builds=builds)
 
 
 def _probe_address(address: str, timeout: float = 3.0) -> None:
@@ -218,7 +248,8 @@ def _run_ray(todo, rev, workers, address, gpus, on_result, prog, stop: StopReque
     started = not ray.is_initialized()
     try:
         if started:
-            kwargs = {"include_dashboard": False, "log_to_driver": False, "configure_logging": False}
+            # workers' output reaches the driver: their progress lines (experts, demos, pretraining)
+            kwargs = {"include_dashboard": False, "log_to_driver": True, "configure_logging": False}
             if address:
                 _probe_address(address)
                 try:

@@ -163,6 +163,15 @@ def config_hash(spec: TrialSpec) -> str:
                         "spec": asdict(settings.chunk.apply(suite.spec(spec.task)))})
 
 
+def pretrain_args(spec: TrialSpec, device: str = "cpu") -> tuple:
+    """The arguments of `bench.pretrain.pretrain` (and `pretrained_entry`) for this trial's shared
+    pretrained policy: (suite, task, policy-facing spec, family, settings, steps, demos, seed, device)."""
+    suite, method_cls, budget, _, settings = trial_config(spec)
+    env_spec = stacked_spec(settings.chunk.apply(suite.spec(spec.task)))
+    return (suite, spec.task, env_spec, method_cls.policy, settings, budget.pretrain_steps, budget.demo_episodes,
+            derive_seed(spec.suite, spec.task, spec.seed, "pretrain"), device)
+
+
 def _build(spec: TrialSpec):
     torch.set_num_threads(spec.threads)
     device = resolve_device(spec.device)
@@ -180,9 +189,7 @@ def _build(spec: TrialSpec):
         normalizer = Normalizer.from_bounds((-1.0,) * d, (1.0,) * d, env_spec.act_dim)
         pre_info = {"init": "scratch", "observations": "raw"}
     else:
-        policy, normalizer, pre_info = pretrain(
-            suite, spec.task, env_spec, method_cls.policy, settings, budget.pretrain_steps,
-            budget.demo_episodes, derive_seed(spec.suite, spec.task, spec.seed, "pretrain"), device)
+        policy, normalizer, pre_info = pretrain(*pretrain_args(spec, device))
     counters = Counters()
     env = suite.make_env(spec.task, method_cls.n_envs(cfg), derive_seed(spec.suite, spec.task, spec.seed, "env"))
     env = _wrap(env, raw_spec)

@@ -26,6 +26,7 @@ import numpy as np
 
 from bench.config import Budget, stable_hash
 from bench.data import Episode, cache_dir
+from bench.progress import note
 from bench.registry import register_suite
 from suites.base import EnvSpec, GymChunkVecEnv, Suite, preserved_global_rng
 from suites.snapshot import gym_mujoco_restore, gym_mujoco_snapshot
@@ -103,7 +104,7 @@ def _band_distance(ret: float, band: tuple[float, float]) -> float:
     return max(band[0] - ret, 0.0, ret - band[1])
 
 
-def expert(task: str, recipe: ExpertRecipe, log=print) -> tuple[Path, dict]:
+def expert(task: str, recipe: ExpertRecipe, log=note) -> tuple[Path, dict]:
     """Train (or load from cache) the expert for `recipe`; -> (chosen checkpoint, its record)."""
     import fcntl
 
@@ -113,6 +114,7 @@ def expert(task: str, recipe: ExpertRecipe, log=print) -> tuple[Path, dict]:
     with open(root / ".lock", "w") as lock:  # parallel trials of one task train it once
         fcntl.flock(lock, fcntl.LOCK_EX)
         if not chosen.exists():
+            log(f"training the SB3 PPO expert for {recipe.env_id} (cached under {root})")
             with preserved_global_rng():
                 info = _train(recipe, root, log)
             tmp = chosen.with_suffix(f".tmp{os.getpid()}")
@@ -140,8 +142,9 @@ def _train(recipe: ExpertRecipe, root: Path, log) -> dict:
             model.save(root / f"ckpt_{model.num_timesteps}.zip")
             ret = float(np.mean([e.rewards.sum() for e in rollout(model, recipe.env_id, seeds, None)]))
             evals.append({"steps": model.num_timesteps, "eval_return": ret, "wall_s": time.perf_counter() - t0})
-            log(f"[gym expert {recipe.env_id}] {model.num_timesteps} steps: eval return {ret:.0f} "
-                f"({time.perf_counter() - t0:.0f} s)")
+            log(f"training the SB3 PPO expert for {recipe.env_id}: {model.num_timesteps:,}/"
+                f"{recipe.max_steps:,} steps (the cap; it stops in its return band {recipe.band}), eval return "
+                f"{ret:.0f}, {time.perf_counter() - t0:.0f} s")
             if _band_distance(ret, recipe.band) == 0.0:
                 break
         best = min(evals, key=lambda e: (_band_distance(e["eval_return"], recipe.band), e["steps"]))

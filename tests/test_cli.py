@@ -290,3 +290,40 @@ def test_custom_budget_is_typed_validated_recorded_and_hashed(capfd, tmp_path):
     assert result["status"] == "ok", result["error"]
     assert result["meta"]["budget_spec"]["env_steps"] == 500
     assert 500 <= result["records"][-1]["env_steps"] <= 500 + 8 * 1
+
+
+def test_build_progress_is_printed_and_the_plan_counts_pretraining_to_build(capfd, tmp_path, monkeypatch):
+    """A sweep names each cache entry it builds (demos, pretraining); the plan lists the pretrained
+    policies not yet cached, with the build seconds measured by earlier trials, in its wall time."""
+    monkeypatch.setenv("DIFFRL_BENCH_CACHE", str(tmp_path / "cache"))
+    base = ["run", "--suite", "toy", "--tasks", "bandit", "--methods", "dppo", "--budget", "smoke",
+            "--results", tmp_path / "r", "--scheduler", "serial"]
+    rc, out, _ = cli(capfd, *base, "--seeds", "1", "--dry-run", "--json")
+    builds = json.loads(out)["pretraining"]
+    assert rc == 0 and [(b["task"], b["family"], b["seed"]) for b in builds] == [("bandit", "diffusion", 0)]
+    assert builds[0]["estimated_s"] is None and not Path(builds[0]["path"]).exists()
+    rc, _, err = cli(capfd, *base, "--seeds", "1")
+    assert rc == 0, err
+    for needle in ("building toy/bandit demonstrations", "built toy/bandit demonstrations in",
+                   "pretraining toy/bandit diffusion policy (seed", "BC steps", "built toy/bandit pretrained"):
+        assert needle in err, needle
+    assert Path(builds[0]["path"]).exists()
+    rc, out, _ = cli(capfd, *base, "--seeds", "2", "--dry-run", "--json")
+    plan = json.loads(out)
+    assert [b["seed"] for b in plan["pretraining"]] == [1]
+    build_s = plan["pretraining"][0]["estimated_s"]
+    assert build_s > 0 and plan["pretraining_without_estimate"] == 0
+    trials_s = sum(t["estimated_s"] for t in plan["trials"])
+    assert plan["estimated_wall_s"] == pytest.approx((trials_s + build_s) / plan["workers"], abs=0.1)
+
+
+def test_eta_counts_pretraining_still_to_build_and_learns_from_finished_work(tmp_path):
+    from bench.scheduler import Progress
+
+    entry = tmp_path / "policy.pt"
+    prog = Progress(2, t0=time.time(), workers=2, estimates={"a": 100.0, "b": 60.0}, builds=[(entry, 40.0)])
+    assert prog.eta() == pytest.approx((100 + 60 + 40) / 2)
+    entry.touch()  # built, and trial a finished, in 280 s on 2 workers: twice the estimate
+    prog.t0, prog.finished = time.time() - 140.0, ["a"]
+    assert prog.eta() == pytest.approx(60 * 2 / 2, rel=0.01)
+    assert Progress(2, t0=time.time() - 10.0, finished=["a"]).eta() == pytest.approx(10.0, rel=0.05)
