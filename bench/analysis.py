@@ -135,8 +135,26 @@ def _curve_matrix(runs: list[list[dict]], axis: str) -> tuple[np.ndarray, np.nda
     return grid, out
 
 
+ALL_SUITES = "all suites"
+
+
+def with_overall(df: pd.DataFrame) -> pd.DataFrame:
+    """With more than one suite at a budget, the table plus a copy of those rows as one more group,
+    suite ALL_SUITES, tasks named suite/task: the overall view across suites (normalized scores)."""
+    parts = [df]
+    for _, g in df.groupby("budget", sort=True):
+        if g["suite"].nunique() > 1:
+            g = g.copy()
+            g["task"] = g["suite"] + "/" + g["task"]
+            g["trial_id"] = ALL_SUITES + "/" + g["trial_id"]
+            g["suite"] = ALL_SUITES
+            parts.append(g)
+    return pd.concat(parts, ignore_index=True) if len(parts) > 1 else df
+
+
 def analyze(df: pd.DataFrame, reps: int, seed: int) -> dict:
     """Everything the report shows, as plain tables and arrays."""
+    df = with_overall(df)
     final, superseded = final_rows(df)
     groups = build_groups(df, final)
     curves = run_curves(df, final)
@@ -183,9 +201,13 @@ def analyze(df: pd.DataFrame, reps: int, seed: int) -> dict:
             grid, mat = _curve_matrix([[curves[i]] for i in c["trial_id"]], "env_steps")
             task_curves[(task, method)] = (grid, *stats.curve_ci(
                 mat, stats.mean, reps, stats.stream_seed(seed, lab, task, method, "task-curve")), len(c))
+        per_task = pd.DataFrame(per_task)
+        compute = {m: {k: float(v[k].mean()) for k in ("env_steps", "grad_steps", "nfe", "wall_s")}
+                   for m, v in per_task.groupby("method")} if len(per_task) else {}
         out["groups"].append({"group": grp, "aggregates": agg, "poi": poi, "taus": taus, "profiles": prof,
-                              "efficiency": eff, "per_task": pd.DataFrame(per_task), "task_curves": task_curves,
-                              "ranks": _ranks(agg)})
+                              "efficiency": eff, "per_task": per_task, "task_curves": task_curves,
+                              "ranks": _ranks(agg), "compute": compute})
+    out["groups"].sort(key=lambda r: (r["group"].suite != ALL_SUITES, r["group"].suite, r["group"].budget))
     return out
 
 

@@ -39,14 +39,21 @@ def _parser() -> argparse.ArgumentParser:
                      help="override a setting: key (every method that has it), method.key, or policy.key")
     run.add_argument("--threads", type=int, default=1, help="torch threads per trial")
     run.add_argument("--gpus-per-trial", type=float, default=0.0)
+    run.add_argument("--memory-per-trial", type=float, default=None, metavar="MB",
+                     help="resident-memory limit of each trial's process: a trial over it becomes a failed row "
+                          "(with Ray also a scheduling reservation)")
     run.add_argument("--device", default="auto",
                      help="where each trial's networks run: auto (cuda when available), cpu, cuda, cuda:N")
+    run.add_argument("--log", action="append", default=[], metavar="LOGGER",
+                     help="stream per-iteration metrics: tensorboard, wandb (offline unless WANDB_MODE says), csv; "
+                          "repeat or comma-separate for several; under <results>/logs/<trial>/")
     run.add_argument("--dry-run", action="store_true",
                      help="print the plan (trials, iterations, evaluation points, estimated time); run nothing")
     run.add_argument("--json", action="store_true", help="with --dry-run: the plan as JSON")
 
     rep = sub.add_parser("report", help="regenerate the leaderboard from results")
-    rep.add_argument("--results", default="results")
+    rep.add_argument("--results", nargs="+", default=["results"], metavar="DIR",
+                     help="one or more results directories, merged into one leaderboard")
     rep.add_argument("--out", default="reports")
     rep.add_argument("--reps", default="2000", help="bootstrap replicates per interval (default 2000)")
     rep.add_argument("--seed", default="0", help="seed of the bootstrap resampling (default 0)")
@@ -140,10 +147,16 @@ def cmd_run(args) -> int:
         raise UserError(f"--threads must be a positive integer, got {args.threads}")
     if args.gpus_per_trial < 0:
         raise UserError("--gpus-per-trial must be >= 0")
+    if args.memory_per_trial is not None and not args.memory_per_trial > 0:
+        raise UserError(f"--memory-per-trial must be a positive number of MB, got {args.memory_per_trial:g}")
     from bench.trial import resolve_device
 
     resolve_device(args.device, local=not (args.scheduler == "ray" and args.ray_address))  # remote GPUs: theirs
-    grid = build_grid(args.suite, tasks, methods, seeds, args.budget, sets, args.threads, args.device)
+    from bench.curves import parse_loggers
+
+    loggers = parse_loggers(args.log)
+    grid = build_grid(args.suite, tasks, methods, seeds, args.budget, sets, args.threads, args.device,
+                      args.memory_per_trial, loggers)
     if args.dry_run:
         from bench.plan import format_plan, plan, to_json
 
@@ -158,6 +171,9 @@ def cmd_run(args) -> int:
             raise UserError("--gpus-per-trial > 0 but no CUDA device is available; use --gpus-per-trial 0")
     summary = run_sweep(grid, Path(args.results), args.scheduler, args.workers, args.ray_address,
                         args.gpus_per_trial, log=lambda s: print(s, flush=True))
+    if summary.get("disk_full"):
+        print(f"bench: error: {summary['disk_full']}", file=sys.stderr, flush=True)
+        return 1
     if summary.get("stopped_by"):
         name = signal.Signals(summary["stopped_by"]).name
         print(f"stopped by {name}: {summary['ran']} trials finished ({summary['failed']} failed) and saved, "
@@ -174,14 +190,15 @@ def cmd_run(args) -> int:
 def cmd_report(args) -> None:
     from bench.report import generate
 
-    if not Path(args.results).is_dir():
-        raise UserError(f"results directory {args.results!r} does not exist; run `bench run` first or pass --results")
+    for d in args.results:
+        if not Path(d).is_dir():
+            raise UserError(f"results directory {d!r} does not exist; run `bench run` first or pass --results")
     reps = _positive_int(args.reps, "--reps")
     try:
         seed = int(args.seed)
     except ValueError:
         raise UserError(f"--seed must be an integer, got {args.seed!r}") from None
-    out = generate(Path(args.results), Path(args.out), reps=reps, seed=seed)
+    out = generate([Path(d) for d in args.results], Path(args.out), reps=reps, seed=seed)
     print(f"wrote {out['markdown']}, {out['html']}, {out['csv']}, {out['json']} and {out['figures']}/")
 
 

@@ -54,27 +54,26 @@ class MeasuredCosts:
 
 def measured_costs(dirs: list[Path]) -> MeasuredCosts:
     import numpy as np
-    import pandas as pd
 
     from bench import results as res
+    from bench.registry import METHODS
 
     rates: dict[tuple[str, str], list[float]] = {}
     builds: dict[tuple[str, str], list[float]] = {}
     for d in dirs:
         try:  # any schema version: only these columns are read
-            df = pd.read_parquet(Path(d) / res.RESULTS_FILE, columns=["suite", "method", "trial_id", "status",
-                                                                      "eval_index", "env_steps", "wall_s", "meta"])
+            df = res.load(Path(d))[["suite", "method", "trial_id", "status", "eval_index", "env_steps", "wall_s",
+                                    "pretrain_s"]]
         except Exception:  # missing or unreadable: no costs from it
             continue
         ok = df[df["status"] == "ok"]
         last = ok.sort_values("eval_index").groupby("trial_id").tail(1)
         for r in last.itertuples():
-            pre = json.loads(r.meta or "{}").get("pretrain", {})
-            built_s = pre.get("build_s", 0.0) if pre.get("built_by_this_trial") else 0.0
-            if r.wall_s - built_s > 0:
-                rates.setdefault((r.suite, r.method), []).append(float(r.env_steps) / (r.wall_s - built_s))
-            if "build_s" in pre:
-                builds.setdefault((r.suite, pre.get("family", "")), []).append(pre["build_s"])
+            built = float(r.pretrain_s) if r.pretrain_s == r.pretrain_s else 0.0  # NaN: not recorded
+            if r.wall_s - built > 0:
+                rates.setdefault((r.suite, r.method), []).append(float(r.env_steps) / (r.wall_s - built))
+            if built > 0 and r.method in METHODS.names():
+                builds.setdefault((r.suite, METHODS.get(r.method).policy), []).append(built)
     return MeasuredCosts({k: float(np.median(v)) for k, v in rates.items()},
                          {k: float(np.median(v)) for k, v in builds.items()})
 

@@ -131,8 +131,9 @@ def get_demos(suite, task: str, n_episodes: int):
 
 
 def pretrain(suite, task: str, spec, family: str, settings: PolicySettings, steps: int, n_demos: int,
-             seed: int, device: str = "cpu") -> tuple[torch.nn.Module, Normalizer, dict]:
-    """BC-pretrained policy (EMA weights) and its normalizer; loaded from cache when present. The
+             seed: int, device: str = "cpu") -> tuple[torch.nn.Module, Normalizer, dict, float]:
+    """BC-pretrained policy (EMA weights), its normalizer, its info, and the seconds this call spent
+    building it (0 when it came from the cache). The
     policy's network is fitted on `device`; what is cached and returned lives on the CPU (a GPU-fitted
     policy is cached under its own key: its weights differ from the CPU fit's in the last bits)."""
     episodes, demo_key = get_demos(suite, task, n_demos)
@@ -164,8 +165,9 @@ def pretrain(suite, task: str, spec, family: str, settings: PolicySettings, step
         os.replace(tmp, p)
 
     built = []
-    info = load_or_build(path, load, lambda p: (build(p), built.append(True)), what)
-    return policy, normalizer, {**info, "family": family, "built_by_this_trial": bool(built)}
+    info = dict(load_or_build(path, load, lambda p: (build(p), built.append(True)), what))
+    build_s = info.pop("build_s", 0.0)  # a timing, kept out of the (deterministic) info
+    return policy, normalizer, info, (build_s if built else 0.0)
 
 
 def _fit(policy, normalizer, episodes, spec, cfg: PretrainConfig, steps: int, seed: int, what: str = "") -> dict:

@@ -44,10 +44,14 @@ def _slug(text: str) -> str:
 def aggregate_table(r: dict) -> Table:
     g, agg, ranks = r["group"], r["aggregates"], r["ranks"]
     names = sorted(agg, key=lambda m: (-agg[m]["iqm"][0], m))
+    comp = r["compute"]
     rows = [[(ranks[m], int(ranks[m].lstrip("="))), m, str(len(g.tasks)), str(len(g.seeds[m])),
-             _ci(agg[m]["iqm"]), _ci(agg[m]["mean"]), _ci(agg[m]["median"]), _ci(agg[m]["optimality_gap"])]
+             _ci(agg[m]["iqm"]), _ci(agg[m]["mean"]), _ci(agg[m]["median"]), _ci(agg[m]["optimality_gap"]),
+             _num(comp[m]["env_steps"], 0), _num(comp[m]["grad_steps"], 0), _num(comp[m]["nfe"], 0),
+             _num(comp[m]["wall_s"], 0)]
             for m in names]
-    return ["rank (IQM)", "method", "tasks", "runs/task", "IQM", "mean", "median", "optimality gap"], rows
+    return ["rank (IQM)", "method", "tasks", "runs/task", "IQM", "mean", "median", "optimality gap",
+            "env steps/run", "optimizer steps/run", "NFE/run", "wall s/run"], rows
 
 
 def task_table(r: dict) -> Table:
@@ -159,6 +163,10 @@ def _sections(df: pd.DataFrame, result: dict, figs: dict[str, dict[str, tuple[by
         g = r["group"]
         out.append(("h2", f"{g.label}"))
         out.append(("p", f"Tasks: {', '.join(g.tasks)}. Methods: {', '.join(g.methods)}."))
+        if g.suite == analysis.ALL_SUITES:
+            out.append(("p", "Every suite's tasks in one matrix of normalized scores (success rates on "
+                             "manipulation, D4RL-normalized returns / 100 on locomotion); each suite's own "
+                             "section follows."))
         out += [("h3", "Aggregates"), ("table", aggregate_table(r), f"agg{i}")]
         few = sorted(m for m, s in g.seeds.items() if len(s) < analysis.MIN_CLAIM_SEEDS)
         if few:
@@ -247,14 +255,16 @@ def write_numbers(out_dir: Path, result: dict, reps: int, seed: int) -> None:
     (out_dir / "aggregates.json").write_text(json.dumps(doc, indent=1, sort_keys=True, default=_json_safe) + "\n")
 
 
-def generate(results_dir: Path, out_dir: Path, reps: int = stats.DEFAULT_REPS,
+def generate(results_dirs: Path | list[Path], out_dir: Path, reps: int = stats.DEFAULT_REPS,
              seed: int = stats.DEFAULT_SEED) -> dict[str, Path]:
-    """Write the report for one results directory; -> {"markdown", "html", "csv", "json", "figures"} paths."""
+    """Write the report for one or more results directories (merged, see `bench.results.load_many`);
+    -> {"markdown", "html", "csv", "json", "figures"} paths."""
     if int(reps) < 1:
         raise UserError(f"--reps must be a positive integer, got {reps}")
-    df = res.load(Path(results_dir))
+    dirs = [Path(d) for d in (results_dirs if isinstance(results_dirs, list | tuple) else [results_dirs])]
+    df = res.load_many(dirs)
     if not len(df):
-        raise UserError(f"no results in {results_dir}; run `bench run` first or pass --results DIR")
+        raise UserError(f"no results in {', '.join(map(str, dirs))}; run `bench run` first or pass --results DIR")
     out_dir = Path(out_dir)
     fig_dir = out_dir / "figures"
     fig_dir.mkdir(parents=True, exist_ok=True)
@@ -275,5 +285,11 @@ def generate(results_dir: Path, out_dir: Path, reps: int = stats.DEFAULT_REPS,
     stamp = datetime.now(UTC).isoformat(timespec="seconds")
     (out_dir / "leaderboard.md").write_text(render_md(sections, prov, stamp))
     (out_dir / "leaderboard.html").write_text(render_html(sections, prov, stamp))
+    from bench.curves import load_curves
+    from bench.diagnostics import write_page
+
+    curves = [load_curves(d) for d in dirs]
+    curves = [c for c in curves if len(c)]
+    write_page(pd.concat(curves, ignore_index=True) if curves else pd.DataFrame(), out_dir)
     return {"markdown": out_dir / "leaderboard.md", "html": out_dir / "leaderboard.html",
             "csv": out_dir / "aggregates.csv", "json": out_dir / "aggregates.json", "figures": fig_dir}

@@ -19,9 +19,12 @@ KEY = ["suite", "task", "method", "seed", "budget", "config_hash"]
 COLUMNS = KEY + [
     "trial_id", "status", "eval_index", "iteration", "env_steps", "wall_s", "nfe", "grad_steps", "episodes_seen",
     "return_mean", "return_std", "success_rate", "normalized_score", "eval_episodes", "eval_sampler",
-    "eval_env_steps", "eval_s", "metrics",
+    "eval_env_steps", "eval_s", "pretrain_s", "metrics",
     "error", "config", "meta", "resume_exact", "schema_version", "finished_at", "attempts",
 ]
+
+# columns added within a schema version (timings): a table written before them reads with them empty
+ADDED_COLUMNS = ("pretrain_s",)
 
 
 def trial_id(key: dict[str, Any]) -> str:
@@ -62,7 +65,31 @@ def load(results_dir: Path) -> pd.DataFrame:
     if versions - {RESULTS_SCHEMA_VERSION}:
         raise UserError(f"{path} has results schema version {sorted(versions, key=str)}; this bench reads version "
                         f"{RESULTS_SCHEMA_VERSION}: use a new --results directory")
-    return df
+    return df.reindex(columns=COLUMNS) if set(ADDED_COLUMNS) - set(df.columns) else df
+
+
+def load_many(dirs: list[Path]) -> pd.DataFrame:
+    """Several results directories as one table. A trial found in more than one is kept once when its
+    rows agree (timings aside); rows that disagree are a UserError naming the trial and both directories."""
+    from bench.trial import VOLATILE_COLUMNS
+
+    tables, seen = [], {}
+    for d in dirs:
+        df = load(d)
+        for tid, rows in df.groupby("trial_id", sort=False):
+            if tid not in seen:
+                seen[tid] = (d, rows)
+                continue
+            other_dir, other = seen[tid]
+            a, b = (x.drop(columns=list(VOLATILE_COLUMNS)).sort_values("eval_index").reset_index(drop=True)
+                    for x in (other, rows))
+            if not a.equals(b):
+                raise UserError(f"trial {tid} is in {other_dir} and {d} with different rows; report those "
+                                "directories separately or remove one of its copies")
+            df = df[df["trial_id"] != tid]
+        tables.append(df)
+    tables = [t for t in tables if len(t)]
+    return pd.concat(tables, ignore_index=True) if tables else pd.DataFrame(columns=COLUMNS)
 
 
 def completed_ids(df: pd.DataFrame) -> set[str]:
@@ -81,10 +108,14 @@ def write(results_dir: Path, df: pd.DataFrame) -> None:
     """Atomic: write a temporary file beside the table, fsync, rename over it."""
     path = Path(results_dir) / RESULTS_FILE
     tmp = path.with_name(f".{RESULTS_FILE}.{os.getpid()}.tmp")
-    df.to_parquet(tmp, index=False)
-    with open(tmp, "rb") as fh:
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
+    try:
+        df.to_parquet(tmp, index=False)
+        with open(tmp, "rb") as fh:
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)  # the table on disk is the previous, complete one
+        raise
 
 
 class ResultsLock:

@@ -4,6 +4,7 @@ the trials in flight, and a rerun of the same command resumes."""
 
 from __future__ import annotations
 
+import errno
 import os
 import signal
 import subprocess
@@ -15,6 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from bench import results as res
+from bench.curves import curves_frame, load_curves, merge_curves, write_curves
 from bench.errors import UserError
 from bench.trial import TrialSpec, checkpoint_path, config_hash, run_trial, validate_spec
 
@@ -32,10 +34,12 @@ def git_revision() -> str:
 
 
 def build_grid(suite: str, tasks: list[str], methods: list[str], seeds: int, budget: str,
-               overrides: dict[str, str], threads: int = 1, device: str = "cpu") -> list[TrialSpec]:
+               overrides: dict[str, str], threads: int = 1, device: str = "cpu",
+               memory_mb: float | None = None, log: tuple[str, ...] = ()) -> list[TrialSpec]:
     if seeds < 1:
         raise UserError(f"--seeds must be a positive integer, got {seeds}")
-    grid = [TrialSpec(suite, t, m, s, budget, tuple(sorted(overrides.items())), threads, device)
+    grid = [TrialSpec(suite, t, m, s, budget, tuple(sorted(overrides.items())), threads, device, memory_mb=memory_mb,
+                      log=log)
             for t in tasks for m in methods for s in range(seeds)]
     for spec in grid:
         validate_spec(spec)
@@ -101,6 +105,10 @@ class StopRequest:
         self._saved.clear()
 
 
+class DiskFull(Exception):
+    """Results could not be written for lack of space: the sweep stops, nothing written is lost."""
+
+
 @dataclass
 class Progress:
     """The sweep's progress line. The ETA comes from the plan (`bench.plan`: each trial's seconds from
@@ -141,10 +149,11 @@ def run_sweep(grid: list[TrialSpec], results_dir: Path, scheduler: str = "ray", 
     results_dir = Path(results_dir).resolve()
     res.check_writable(results_dir)
     with res.ResultsLock(results_dir):
-        table = res.load(results_dir)
+        table, curves = res.load(results_dir), load_curves(results_dir)
         done_ids = res.completed_ids(table)
         ckpt_dir = str(results_dir / ".checkpoints")
-        grid = [replace(s, checkpoint_dir=ckpt_dir) for s in grid]
+        grid = [replace(s, checkpoint_dir=ckpt_dir, log_dir=str(results_dir / "logs") if s.log else "")
+                for s in grid]
         hashes = {s: config_hash(s) for s in grid}
         todo = [s for s in grid if res.trial_id({**s.__dict__, "config_hash": hashes[s]}) not in done_ids]
         log(f"{len(grid)} trials: {len(grid) - len(todo)} already done, {len(todo)} to run "
@@ -155,17 +164,32 @@ def run_sweep(grid: list[TrialSpec], results_dir: Path, scheduler: str = "ray", 
         prog = _progress(todo, results_dir, 1 if scheduler == "serial" else (workers or os.cpu_count() or 1))
 
         failed_trials: list[str] = []
+        disk_full = ""
 
         def on_result(result):
-            nonlocal table
+            nonlocal table, curves
             ok = result["status"] == "ok"
             if not ok:
                 failed_trials.append(result["spec"].label)
             prog.done += ok
             prog.failed += not ok
             stamp = datetime.now(UTC).isoformat(timespec="seconds")
-            table = res.merge(table, res.records_to_frame(result, hashes[result["spec"]], stamp))
-            res.write(results_dir, table)
+            merged = res.merge(table, res.records_to_frame(result, hashes[result["spec"]], stamp))
+            key = {k: getattr(result["spec"], k) for k in ("suite", "task", "method", "seed", "budget")}
+            key["config_hash"] = hashes[result["spec"]]
+            merged_curves = merge_curves(curves, curves_frame(key, res.trial_id(key), result.get("curve", [])))
+            try:
+                # curves first: killed between the two, the trial is not done and its rerun replaces its curve
+                write_curves(results_dir, merged_curves)
+                res.write(results_dir, merged)
+            except OSError as exc:
+                if exc.errno in (errno.ENOSPC, errno.EDQUOT):
+                    raise DiskFull(f"no space left writing {results_dir / res.RESULTS_FILE}: the "
+                                   f"{prog.done + prog.failed} trials finished before are saved, "
+                                   f"{result['spec'].label} keeps its checkpoint; free space and rerun the "
+                                   "same command to resume") from None
+                raise
+            table, curves = merged, merged_curves
             ckpt = checkpoint_path(result["spec"], hashes[result["spec"]])
             if ckpt is not None:
                 ckpt.unlink(missing_ok=True)  # only after its rows are safely on disk
@@ -191,11 +215,13 @@ def run_sweep(grid: list[TrialSpec], results_dir: Path, scheduler: str = "ray", 
                 _run_ray(todo, rev, workers, ray_address, gpus_per_trial, on_result, prog, stop)
         except KeyboardInterrupt:
             stop.signum = stop.signum or signal.SIGINT
+        except DiskFull as exc:
+            disk_full = str(exc)
         finally:
             stop.restore()
         return {"total": len(grid), "ran": prog.done + prog.failed, "failed": prog.failed,
                 "failed_trials": failed_trials, "stopped_by": stop.signum,
-                "not_run": len(todo) - prog.done - prog.failed}
+                "not_run": len(todo) - prog.done - prog.failed, "disk_full": disk_full}
 
 
 def _progress(todo: list[TrialSpec], results_dir: Path, workers: int) -> Progress:
@@ -267,7 +293,11 @@ def _run_ray(todo, rev, workers, address, gpus, on_result, prog, stop: StopReque
         # Retries are the driver's, not Ray's, so that each is counted and recorded with the trial.
         # run_trial never raises: an exception here means the worker process or its node died; the
         # retry resumes from the trial's last checkpoint when the checkpoint directory is shared.
-        remote = ray.remote(num_cpus=todo[0].threads, num_gpus=gpus, max_retries=0)(run_trial)
+        memory = {"memory": int(todo[0].memory_mb * 2**20)} if todo[0].memory_mb else {}
+        if memory and avail.get("memory", 0) < memory["memory"]:  # else Ray would wait forever
+            raise UserError(f"--memory-per-trial {todo[0].memory_mb:g} MB is more than the Ray cluster offers "
+                            f"({avail.get('memory', 0) / 2**20:,.0f} MB); lower it")
+        remote = ray.remote(num_cpus=todo[0].threads, num_gpus=gpus, max_retries=0, **memory)(run_trial)
         stop.install()  # after ray.init, which installs its own SIGTERM handler
         pending = {remote.remote(spec, rev): (spec, 1) for spec in todo}
         prog.running = min(len(todo), int(avail.get("CPU", 1)))
@@ -284,6 +314,13 @@ def _run_ray(todo, rev, workers, address, gpus, on_result, prog, stop: StopReque
                     result = ray.get(ref)
                 except Exception as exc:
                     if stop.signum is not None:  # stopping (a terminal's Ctrl-C also reaches the workers)
+                        continue
+                    if isinstance(exc, ray.exceptions.OutOfMemoryError):  # a retry would only be killed again
+                        result = {"spec": spec, "status": "failed", "records": [], "meta": {},
+                                  "error": "killed by Ray's memory monitor (the node ran out of memory); "
+                                           f"lower the workers or set --memory-per-trial: {exc}"}
+                        result["meta"]["attempts"] = attempt
+                        on_result(result)
                         continue
                     if attempt <= max_retries:
                         pending[remote.remote(spec, rev)] = (spec, attempt + 1)

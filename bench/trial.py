@@ -18,16 +18,20 @@ import torch
 
 import bench
 from bench.config import Budget, apply_overrides, customize_budget, get_budget, stable_hash
+from bench.curves import curve_row, run_name, trial_log
 from bench.data import Normalizer
 from bench.errors import UserError
+from bench.memory import memory_limit
 from bench.pretrain import PolicySettings, build_policy, pretrain
 from bench.registry import METHODS, SUITES
+from bench.results import trial_id
 from bench.rollout import Counters, evaluate
 from bench.seeding import derive_seed, seed_everything
 from methods.base import TrialContext
 from suites.base import ObsHistory, map_leaves, stacked_spec, state_from_tensors, state_to_tensors
 
-TIMING_COLUMNS = ("wall_s", "eval_s", "finished_at")  # the only columns that differ between identical runs
+# the only columns that differ between identical runs
+TIMING_COLUMNS = ("wall_s", "eval_s", "pretrain_s", "finished_at")
 VOLATILE_COLUMNS = TIMING_COLUMNS + ("attempts",)  # ... and between runs where Ray lost a worker
 
 
@@ -42,6 +46,9 @@ class TrialSpec:
     threads: int = 1
     device: str = "cpu"  # cpu | cuda | cuda:N | auto (cuda when available); see resolve_device
     checkpoint_dir: str = ""  # where the trial checkpoints at every evaluation ("" = never)
+    memory_mb: float | None = None  # resident-memory limit of the trial's process (bench.memory)
+    log: tuple[str, ...] = ()  # live loggers (bench.curves.LOGGERS)
+    log_dir: str = ""  # where they write, one run per trial
 
     @property
     def label(self) -> str:
@@ -136,9 +143,11 @@ def run_trial(spec: TrialSpec, git_rev: str = "") -> dict[str, Any]:
     meta = {"versions": versions(), "git_rev": git_rev, "hardware": f"{platform.machine()} {spec.threads} thread(s)"}
     try:
         meta["device"] = resolve_device(spec.device)
-        records, more, resumed = _run(spec, t0)
+        with memory_limit(spec.memory_mb):
+            records, more, resumed, curve = _run(spec, t0)
         meta.update(more)
-        return {"spec": spec, "status": "ok", "records": records, "meta": meta, "error": "", "resumed_at": resumed}
+        return {"spec": spec, "status": "ok", "records": records, "meta": meta, "error": "", "resumed_at": resumed,
+                "curve": curve}
     except Exception as exc:  # a failing trial is recorded, never fatal to the sweep
         err = f"{type(exc).__name__}: {exc}\n{traceback.format_exc()}"
         return {"spec": spec, "status": "failed", "records": [], "meta": meta, "error": err,
@@ -187,9 +196,9 @@ def _build(spec: TrialSpec):
         # scratch at a third of SB3's Hopper return (docs/ppo-scratch-vs-sb3.md)
         d = env_spec.obs_dim
         normalizer = Normalizer.from_bounds((-1.0,) * d, (1.0,) * d, env_spec.act_dim)
-        pre_info = {"init": "scratch", "observations": "raw"}
+        pre_info, pretrain_s = {"init": "scratch", "observations": "raw"}, 0.0
     else:
-        policy, normalizer, pre_info = pretrain(*pretrain_args(spec, device))
+        policy, normalizer, pre_info, pretrain_s = pretrain(*pretrain_args(spec, device))
     counters = Counters()
     env = suite.make_env(spec.task, method_cls.n_envs(cfg), derive_seed(spec.suite, spec.task, spec.seed, "env"))
     env = _wrap(env, raw_spec)
@@ -202,7 +211,7 @@ def _build(spec: TrialSpec):
     policy.to_device(device)  # before the method copies it (frozen copies land on the device too)
     method = method_cls(cfg, ctx)
     move_nets(method, device)  # critics and anything else the method built
-    return method, ctx, cfg, settings, pre_info
+    return method, ctx, cfg, settings, pre_info, pretrain_s
 
 
 def _wrap(env, raw_spec):
@@ -220,7 +229,7 @@ def build_method(spec: TrialSpec):
 
 def _run(spec: TrialSpec, t0: float):
     chash = config_hash(spec)
-    method, ctx, cfg, settings, pre_info = _build(spec)
+    method, ctx, cfg, settings, pre_info, pretrain_s = _build(spec)
     suite, env_spec, budget = ctx.suite, ctx.spec, ctx.budget
     policy, normalizer, counters, env = ctx.policy, ctx.normalizer, ctx.counters, ctx.env
     n_eval = min(budget.eval_episodes, getattr(suite, "max_eval_envs", 64))
@@ -229,6 +238,7 @@ def _run(spec: TrialSpec, t0: float):
     eval_ids = derive_seed(spec.suite, spec.task, "eval") + np.arange(budget.eval_episodes)
     eval_gen = torch.Generator()
     records: list[dict[str, Any]] = []
+    curve: list[dict[str, Any]] = []  # one row per iteration (bench.curves)
     nfe_eval = 0
 
     def evaluate_now(iteration: int, metrics: dict[str, float]):
@@ -254,6 +264,7 @@ def _run(spec: TrialSpec, t0: float):
             "success_rate": float(succ.mean()), "normalized_score": float(norm.mean()),
             "eval_episodes": len(rets), "eval_sampler": method.eval_sampler, "eval_env_steps": eval_steps,
             "eval_s": time.perf_counter() - te,
+            "pretrain_s": pretrain_s,  # seconds this trial spent building the shared pretrained policy
             "metrics": {k: float(v) for k, v in metrics.items()},
         })
 
@@ -265,28 +276,40 @@ def _run(spec: TrialSpec, t0: float):
         next_eval, iteration = budget.eval_every, 0
         ctx.begin_segment(0)  # fresh seeded episodes; from here on they run to their natural end
         if ckpt:
-            save_checkpoint(ckpt, method, ctx, records, next_eval, iteration, nfe_eval, time.perf_counter() - t0)
+            save_checkpoint(ckpt, method, ctx, records, next_eval, iteration, nfe_eval, time.perf_counter() - t0,
+                            curve)
     else:
         records, next_eval, iteration, nfe_eval = saved["records"], saved["next_eval"], saved["iteration"], \
             saved["nfe_eval"]
+        curve = saved.get("curve", [])
         t0 = time.perf_counter() - saved["wall_s"]
         resume_exact = ctx.restore_training_state(state_from_tensors(saved.get("training")), len(records) - 1)
-    while counters.env_steps < budget.env_steps:
-        metrics = method.train_iteration()
-        iteration += 1
-        bad = [k for k, v in metrics.items() if not math.isfinite(v)]
-        if bad:
-            raise FloatingPointError(f"non-finite {', '.join(bad)} at iteration {iteration}")
-        if counters.env_steps >= next_eval or counters.env_steps >= budget.env_steps:
-            evaluate_now(iteration, metrics)
-            next_eval = next_eval_after(counters.env_steps, next_eval, budget.eval_every)
-            if ckpt:
-                save_checkpoint(ckpt, method, ctx, records, next_eval, iteration, nfe_eval, time.perf_counter() - t0)
+    tid = trial_id({**asdict(spec), "config_hash": chash})
+    with trial_log(spec.log, spec.log_dir, run_name(tid), {**asdict(cfg), "config_hash": chash}, curve) as log:
+        while counters.env_steps < budget.env_steps:
+            metrics = method.train_iteration()
+            iteration += 1
+            bad = [k for k, v in metrics.items() if not math.isfinite(v)]
+            if bad:
+                raise FloatingPointError(f"non-finite {', '.join(bad)} at iteration {iteration}")
+            curve.append(curve_row(iteration, counters, time.perf_counter() - t0, policy.nfe - nfe_eval, metrics))
+            if log:
+                log.log(curve[-1])
+            if counters.env_steps >= next_eval or counters.env_steps >= budget.env_steps:
+                evaluate_now(iteration, metrics)
+                if log:
+                    log.log_eval(records[-1])
+                next_eval = next_eval_after(counters.env_steps, next_eval, budget.eval_every)
+                if ckpt:
+                    save_checkpoint(ckpt, method, ctx, records, next_eval, iteration, nfe_eval,
+                                    time.perf_counter() - t0, curve)
     env.close(), eval_env.close()
+    for r in records:  # a resumed trial's build time is its first process's
+        r["pretrain_s"] = records[0]["pretrain_s"]
     meta = {"config_hash": chash, "config": asdict(cfg), "policy_settings": settings.as_key(),
             "pretrain": pre_info, "eval_rule": suite.eval_rule, "budget_spec": asdict(budget),
             "resume_exact": resume_exact}
-    return records, meta, (None if saved is None else saved["counters"]["env_steps"])
+    return records, meta, (None if saved is None else saved["counters"]["env_steps"]), curve
 
 
 def next_eval_after(env_steps: int, next_eval: int, eval_every: int) -> int:
@@ -303,10 +326,10 @@ def checkpoint_path(spec: TrialSpec, chash: str) -> Path | None:
     return Path(spec.checkpoint_dir) / f"{key}.pt"
 
 
-def save_checkpoint(path: Path, method, ctx, records, next_eval, iteration, nfe_eval, wall_s) -> None:
+def save_checkpoint(path: Path, method, ctx, records, next_eval, iteration, nfe_eval, wall_s, curve) -> None:
     """Everything the trial loop needs to continue bit for bit from this evaluation point; atomic."""
     state = {"method": method.state_dict(), "generator": ctx.generator.get_state(),
-             "counters": dict(vars(ctx.counters)), "records": records, "next_eval": next_eval,
+             "counters": dict(vars(ctx.counters)), "records": records, "curve": curve, "next_eval": next_eval,
              "iteration": iteration, "nfe_eval": nfe_eval, "wall_s": wall_s, "nfe": ctx.policy.nfe,
              "rng": (torch.get_rng_state(), state_to_tensors(np.random.get_state()), random.getstate()),
              "training": state_to_tensors(ctx.training_state())}

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import errno
 import os
 import signal
 import subprocess
@@ -16,6 +17,7 @@ import torch
 
 from bench import results as res
 from bench.config import get_budget
+from bench.curves import CURVE_COLUMNS, load_curves, run_name
 from bench.registry import METHODS, SUITES
 from bench.scheduler import build_grid, run_sweep
 from bench.trial import VOLATILE_COLUMNS
@@ -23,7 +25,7 @@ from bench.trial import VOLATILE_COLUMNS
 REPO = Path(__file__).resolve().parent.parent
 BENCH = [sys.executable, "-m", "bench.cli"]
 SWEEP = ["run", "--suite", "toy", "--tasks", "reach", "--methods", "dppo,gaussian_ppo", "--seeds", "2",
-         "--budget", "smoke", "--scheduler", "serial"]
+         "--budget", "smoke", "--scheduler", "serial", "--log", "csv"]
 
 
 def _env(cache: Path) -> dict:
@@ -36,14 +38,30 @@ def _table(results: Path) -> pd.DataFrame:
     return df.drop(columns=list(VOLATILE_COLUMNS)).sort_values(["trial_id", "eval_index"]).reset_index(drop=True)
 
 
+def _curves(results: Path) -> pd.DataFrame:
+    """curves.parquet without its timing column; each trial's live CSV must hold the same rows."""
+    df = load_curves(results).sort_values(["trial_id", "iteration"]).reset_index(drop=True)
+    assert not df.duplicated(["trial_id", "iteration"]).any()
+    for tid, rows in df.groupby("trial_id"):
+        logged = pd.read_csv(results / "logs" / run_name(tid) / "curve.csv")
+        want = rows.drop(columns=[c for c in CURVE_COLUMNS[:7]]).dropna(axis=1, how="all").reset_index(drop=True)
+        pd.testing.assert_frame_equal(logged[list(want.columns)], want, check_dtype=False, rtol=1e-9)
+    return df.drop(columns=["wall_s"])
+
+
 @pytest.fixture(scope="module")
-def reference(tmp_path_factory):
+def reference_dir(tmp_path_factory):
     """The uninterrupted sweep, with its own cache."""
     root = tmp_path_factory.mktemp("reference")
     out = subprocess.run(BENCH + SWEEP + ["--results", str(root / "results")], env=_env(root / "cache"),
                          capture_output=True, text=True, timeout=300, cwd=REPO)
     assert out.returncode == 0, out.stderr
-    return _table(root / "results")
+    return root / "results"
+
+
+@pytest.fixture(scope="module")
+def reference(reference_dir):
+    return _table(reference_dir)
 
 
 def _wait_for(cond, proc, timeout=120.0):
@@ -88,7 +106,7 @@ KILL_POINTS = {
 
 
 @pytest.mark.parametrize("point", list(KILL_POINTS))
-def test_sigkill_then_resume_equals_uninterrupted(point, reference, tmp_path):
+def test_sigkill_then_resume_equals_uninterrupted(point, reference, reference_dir, tmp_path):
     results, cache = tmp_path / "results", tmp_path / "cache"
     proc = subprocess.Popen(BENCH + SWEEP + ["--results", str(results)], env=_env(cache), cwd=REPO,
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
@@ -107,6 +125,7 @@ def test_sigkill_then_resume_equals_uninterrupted(point, reference, tmp_path):
     after = _table(results)
     pd.testing.assert_frame_equal(after, reference)
     assert not after.duplicated(["trial_id", "eval_index"]).any()
+    pd.testing.assert_frame_equal(_curves(results), _curves(reference_dir))  # no iteration lost or logged twice
     assert not list((results / ".checkpoints").glob("*.pt")), "finished trials leave no checkpoints"
 
 
@@ -132,6 +151,7 @@ def faulty_plugins(monkeypatch):
 
     yield
     METHODS._items.pop("nan_ppo", None)
+    METHODS._items.pop("hungry_ppo", None)
     SUITES._items.pop("toy_crash", None)
 
 
@@ -148,6 +168,55 @@ def test_nan_and_crashing_trials_are_isolated(faulty_plugins, tmp_path):
     crash = by[("toy_crash", "gaussian_ppo")]
     assert crash.status == "failed" and "worker lost 3 times" in crash.error and crash.attempts == 3
     assert len(df[(df.suite == "toy") & (df.method == "gaussian_ppo")]) == 3  # its evaluations are all there
+
+
+def test_a_trial_over_its_memory_limit_is_a_failed_row_and_the_sweep_goes_on(faulty_plugins, tmp_path):
+    grid = build_grid("toy", ["bandit"], ["hungry_ppo", "gaussian_ppo"], 1, "smoke", {}, memory_mb=2000)
+    summary = run_sweep(grid, tmp_path, "ray", workers=2, log=lambda s: None)
+    assert {k: summary[k] for k in ("total", "ran", "failed")} == {"total": 2, "ran": 2, "failed": 1}
+    df = res.load(tmp_path)
+    hungry, ok = df[df.method == "hungry_ppo"].iloc[0], df[df.method == "gaussian_ppo"]
+    assert hungry.status == "failed" and hungry.attempts == 1
+    assert hungry.error.startswith("MemoryLimitExceeded: the trial's process reached")
+    assert "over its --memory-per-trial limit of 2,000 MB" in hungry.error
+    assert (ok.status == "ok").all() and len(ok) == 3  # its evaluations are all there
+
+
+def test_memory_limit_is_checked_before_anything_runs(tmp_path, capfd):
+    from bench.cli import main
+
+    for bad, needle in (("0", "positive number of MB"), ("1e9", "more than the Ray cluster offers")):
+        rc = main(["run", "--suite", "toy", "--tasks", "bandit", "--methods", "dppo", "--seeds", "1", "--budget",
+                   "smoke", "--results", str(tmp_path / "r"), "--memory-per-trial", bad])
+        err = capfd.readouterr().err.strip().splitlines()
+        assert rc == 2 and len(err) == 1 and needle in err[0], err
+    assert not (tmp_path / "r" / res.RESULTS_FILE).exists()
+
+
+def test_a_full_disk_stops_the_sweep_with_one_line_and_loses_nothing(reference, tmp_path, capfd, monkeypatch):
+    """The second results write hits ENOSPC: the first trial's rows stay intact, no partial file is
+    left, one error line and exit 1; once there is space, the same command completes the sweep."""
+    from bench.cli import main
+
+    real, calls = pd.DataFrame.to_parquet, []
+
+    def to_parquet(self, path, *args, **kwargs):
+        calls.append(path)
+        if len(calls) == 2:
+            Path(path).write_bytes(b"half a table")
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return real(self, path, *args, **kwargs)
+
+    results = tmp_path / "results"
+    monkeypatch.setattr(pd.DataFrame, "to_parquet", to_parquet)
+    rc = main(SWEEP + ["--results", str(results)])
+    errors = [line for line in capfd.readouterr().err.splitlines() if line.startswith("bench: error:")]
+    assert rc == 1 and len(errors) == 1 and "no space left writing" in errors[0] and "rerun" in errors[0]
+    assert res.load(results)["trial_id"].nunique() == 1
+    assert sorted(p.name for p in results.iterdir() if p.is_file()) == [".lock", res.RESULTS_FILE]
+    monkeypatch.undo()
+    assert main(SWEEP + ["--results", str(results)]) == 0
+    pd.testing.assert_frame_equal(_table(results), reference)
 
 
 def test_lost_ray_node_mid_sweep_gives_identical_results(tmp_path):

@@ -1,10 +1,13 @@
 """Plug-ins for reliability tests, loaded through $DIFFRL_BENCH_PLUGINS (so Ray workers see them too):
-a method whose losses turn NaN, and a suite whose simulator process dies mid-episode."""
+a method whose losses turn NaN, one that hoards memory, and a suite whose simulator process dies
+mid-episode."""
 
 from __future__ import annotations
 
 import os
 from dataclasses import dataclass
+
+import numpy as np
 
 from bench.registry import register_method, register_suite
 from methods.gaussian_ppo import GaussianPPO, GaussianPPOConfig
@@ -26,6 +29,17 @@ class NaNPPO(GaussianPPO):
         out = super().train_iteration()
         self.calls = getattr(self, "calls", 0) + 1
         return {**out, "pg_loss": float("nan")} if self.calls >= 2 else out
+
+
+@register_method("hungry_ppo")
+class HungryPPO(GaussianPPO):
+    """Gaussian PPO that hoards 100 MB at a time on its first iteration, up to 4 GB."""
+
+    Config = NaNConfig
+
+    def train_iteration(self):
+        self.hoard = [np.ones(100 * 2**20 // 8) for _ in range(40)]
+        return super().train_iteration()
 
 
 class CrashingEnv(ToyVecEnv):

@@ -1,0 +1,24 @@
+#!/usr/bin/env bash
+# The committed leaderboard: every registered method x the three real suites x each suite's default tasks
+# x 5 seeds at the quick budget, into results/leaderboard/, its report in reports/leaderboard/.
+# Days of compute on a 2-core machine, so it goes seed by seed (every method and suite gets seed 0 before
+# any gets seed 1) and is resumable: Ctrl-C stops it cleanly, rerunning continues where it stopped, and a
+# method added later (a new file or plug-in) runs only its own trials. Extra arguments go to every
+# `bench run` (e.g. --workers 8, --ray-address HOST:PORT). The report is regenerated after each suite.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+bash scripts/setup.sh
+export RAY_AUTH_MODE=disabled
+RESULTS=results/leaderboard
+status=0
+for seeds in 1 2 3 4 5; do
+  for suite in metaworld robosuite gym; do
+    rc=0
+    .venv/bin/bench run --suite "$suite" --methods all --seeds "$seeds" --budget quick --results "$RESULTS" "$@" || rc=$?
+    if [ "$rc" -ge 128 ]; then exit "$rc"; fi  # stopped by a signal: rerun to resume
+    if [ "$rc" -eq 2 ]; then exit 2; fi        # bad input
+    [ "$rc" -eq 0 ] || status=$rc              # failed trials are rows; the sweep goes on
+    .venv/bin/bench report --results "$RESULTS" --out reports/leaderboard >/dev/null
+  done
+done
+exit "$status"

@@ -1,0 +1,90 @@
+"""Per-iteration curves: curves.parquet, the live CSV and TensorBoard loggers, the --log errors."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+
+import pandas as pd
+import pytest
+
+from bench import results as res
+from bench.cli import main
+from bench.curves import CURVE_COLUMNS, load_curves, run_name
+
+SWEEP = ["run", "--suite", "toy", "--tasks", "bandit", "--methods", "dppo,grpo", "--seeds", "1", "--budget", "smoke",
+         "--scheduler", "serial"]
+
+
+def test_every_iteration_is_recorded_and_streamed_to_csv_and_tensorboard(tmp_path):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    results = tmp_path / "r"
+    assert main(SWEEP + ["--results", str(results), "--log", "tensorboard,csv"]) == 0
+    table, curves = res.load(results), load_curves(results)
+    assert set(curves["trial_id"]) == set(table["trial_id"])
+    for tid, rows in curves.groupby("trial_id"):
+        last = table[table.trial_id == tid].sort_values("eval_index").iloc[-1]
+        assert list(rows["iteration"]) == list(range(1, int(last.iteration) + 1))
+        assert rows["env_steps"].is_monotonic_increasing and rows["env_steps"].iloc[-1] == last.env_steps
+        assert rows["grad_steps"].iloc[-1] == last.grad_steps and rows["nfe"].iloc[-1] == last.nfe
+        metrics = sorted(json.loads(last.metrics))
+        assert metrics and set(metrics) <= set(rows.columns)
+
+        run = results / "logs" / run_name(tid)
+        logged = pd.read_csv(run / "curve.csv")
+        want = rows.drop(columns=CURVE_COLUMNS[:7]).dropna(axis=1, how="all").reset_index(drop=True)
+        pd.testing.assert_frame_equal(logged[list(want.columns)], want, check_dtype=False, rtol=1e-9)
+
+        acc = EventAccumulator(str(run))
+        acc.Reload()
+        tags = set(acc.Tags()["scalars"])
+        assert {f"train/{m}" for m in metrics} | {"progress/grad_steps", "eval/normalized_score"} <= tags
+        assert [e.step for e in acc.Scalars(f"train/{metrics[0]}")] == list(rows["env_steps"])
+        assert [e.step for e in acc.Scalars("eval/normalized_score")] == \
+            list(table[(table.trial_id == tid) & (table.eval_index > 0)].sort_values("eval_index")["env_steps"])
+        assert any(t.startswith("config") for t in acc.Tags()["tensors"])  # the effective config as text
+
+
+def test_log_errors_are_one_line(tmp_path, capfd, monkeypatch):
+    for bad, needle in (("tensorbored", "unknown --log 'tensorbored'"),):
+        assert main(SWEEP + ["--results", str(tmp_path / "r"), "--log", bad]) == 2
+        err = capfd.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and needle in err[0], err
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda n, *a: None if n == "wandb" else real(n, *a))
+    assert main(SWEEP + ["--results", str(tmp_path / "r"), "--log", "csv,wandb"]) == 2
+    err = capfd.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--log wandb needs the 'wandb' package" in err[0], err
+    assert not (tmp_path / "r").exists()
+
+
+@pytest.mark.parametrize("kind", ["csv"])
+def test_curves_are_deterministic(tmp_path, kind):
+    a, b = tmp_path / "a", tmp_path / "b"
+    assert main(SWEEP + ["--results", str(a), "--log", kind]) == 0
+    assert main(SWEEP + ["--results", str(b)]) == 0
+    pd.testing.assert_frame_equal(load_curves(a).drop(columns="wall_s"), load_curves(b).drop(columns="wall_s"))
+
+
+def test_metric_bands_are_median_and_quartiles_across_runs():
+    import numpy as np
+
+    from bench.diagnostics import metric_bands
+
+    x = np.array([0.0, 10.0])
+    runs = [(x, np.array([v, v])) for v in (1.0, 2.0, 3.0, 4.0, 100.0)]
+    grid, med, lo, hi = metric_bands(runs)
+    assert grid[0] == 0 and grid[-1] == 10
+    assert np.all(med == 3.0) and np.all(lo == 2.0) and np.all(hi == 4.0)
+
+
+def test_report_writes_a_diagnostics_page_per_suite_and_method(tmp_path):
+    results, out = tmp_path / "r", tmp_path / "rep"
+    assert main(SWEEP + ["--results", str(results)]) == 0
+    assert main(["report", "--results", str(results), "--out", str(out), "--reps", "50"]) == 0
+    page = (out / "diagnostics.md").read_text()
+    for method in ("dppo", "grpo"):
+        assert f"## toy / smoke / {method}" in page
+        assert (out / "figures" / f"diag_toy_smoke_{method}.png").stat().st_size > 1000
+    assert "data:image/png;base64," in (out / "diagnostics.html").read_text()
