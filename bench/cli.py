@@ -74,6 +74,15 @@ def _parser() -> argparse.ArgumentParser:
     dem.add_argument("--suite", required=True)
     dem.add_argument("--tasks", default=None)
     dem.add_argument("--budget", default="quick")
+
+    ev = sub.add_parser("eval", help="evaluate an exported policy (<results>/policies/*.pt)")
+    ev.add_argument("--policy", required=True, metavar="FILE")
+    ev.add_argument("--suite", default=None, help="default: the policy's own")
+    ev.add_argument("--task", default=None, help="default: the policy's own")
+    ev.add_argument("--episodes", default=None, help="default: the trial's evaluation episodes")
+    ev.add_argument("--seed", default=None, help="noise seed (default: the trial's seed)")
+    ev.add_argument("--protocol", default="bench", choices=["bench", "official"])
+    ev.add_argument("--json", action="store_true")
     return p
 
 
@@ -253,12 +262,37 @@ def cmd_perf(args) -> None:
         print(f"wrote {args.json}")
 
 
+def cmd_eval(args) -> int:
+    from bench.evaluation import evaluate_policy
+
+    if args.protocol == "official":
+        raise UserError("--protocol official (the simulators' own evaluators) is not available yet; "
+                        "use --protocol bench")
+    episodes = None if args.episodes is None else _positive_int(args.episodes, "--episodes")
+    try:
+        seed = None if args.seed is None else int(args.seed)
+    except ValueError:
+        raise UserError(f"--seed must be an integer, got {args.seed!r}") from None
+    out = evaluate_policy(args.policy, args.suite, args.task, episodes, seed)
+    if args.json:
+        print(json.dumps(out, indent=2))
+        return 0
+    line = (f"{out['suite']}/{out['task']}, {out['episodes']} episodes, seed {out['seed']} ({out['protocol']} "
+            f"protocol): normalized score {out['normalized_score']:.2f}, success {out['success_rate']:.3f}, "
+            f"return {out['return_mean']:.3f}")
+    if "trial_final" in out:
+        line += ("; identical to the trial's final evaluation" if out["reproduces_trial"] else
+                 f"; the trial's final evaluation was {out['trial_final']['normalized_score']:.2f}")
+    print(line)
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     os.environ.setdefault("RAY_AUTH_MODE", "disabled")
     try:
         args = _parser().parse_args(argv)
         handler = {"list": cmd_list, "run": cmd_run, "report": cmd_report, "demos": cmd_demos,
-                   "perf": cmd_perf}[args.cmd]
+                   "perf": cmd_perf, "eval": cmd_eval}[args.cmd]
         return handler(args) or 0
     except UserError as exc:
         print(f"bench: error: {exc}", file=sys.stderr)

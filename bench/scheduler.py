@@ -152,8 +152,8 @@ def run_sweep(grid: list[TrialSpec], results_dir: Path, scheduler: str = "ray", 
         table, curves = res.load(results_dir), load_curves(results_dir)
         done_ids = res.completed_ids(table)
         ckpt_dir = str(results_dir / ".checkpoints")
-        grid = [replace(s, checkpoint_dir=ckpt_dir, log_dir=str(results_dir / "logs") if s.log else "")
-                for s in grid]
+        grid = [replace(s, checkpoint_dir=ckpt_dir, log_dir=str(results_dir / "logs") if s.log else "",
+                        export_dir=str(results_dir / "policies")) for s in grid]
         hashes = {s: config_hash(s) for s in grid}
         todo = [s for s in grid if res.trial_id({**s.__dict__, "config_hash": hashes[s]}) not in done_ids]
         log(f"{len(grid)} trials: {len(grid) - len(todo)} already done, {len(todo)} to run "

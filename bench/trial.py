@@ -21,14 +21,16 @@ from bench.config import Budget, apply_overrides, customize_budget, get_budget, 
 from bench.curves import curve_row, run_name, trial_log
 from bench.data import Normalizer
 from bench.errors import UserError
+from bench.evaluation import Evaluator, wrap_env
+from bench.export import EvalParts, policy_blob, save_blob
 from bench.memory import memory_limit
 from bench.pretrain import PolicySettings, build_policy, pretrain
 from bench.registry import METHODS, SUITES
 from bench.results import trial_id
-from bench.rollout import Counters, evaluate
+from bench.rollout import Counters
 from bench.seeding import derive_seed, seed_everything
-from methods.base import TrialContext
-from suites.base import ObsHistory, map_leaves, stacked_spec, state_from_tensors, state_to_tensors
+from methods.base import EVAL_SAMPLER, TrialContext
+from suites.base import map_leaves, stacked_spec, state_from_tensors, state_to_tensors
 
 # the only columns that differ between identical runs
 TIMING_COLUMNS = ("wall_s", "eval_s", "pretrain_s", "finished_at")
@@ -49,6 +51,7 @@ class TrialSpec:
     memory_mb: float | None = None  # resident-memory limit of the trial's process (bench.memory)
     log: tuple[str, ...] = ()  # live loggers (bench.curves.LOGGERS)
     log_dir: str = ""  # where they write, one run per trial
+    export_dir: str = ""  # where the final (and the pretrained) policy is exported ("" = nowhere)
 
     @property
     def label(self) -> str:
@@ -201,7 +204,7 @@ def _build(spec: TrialSpec):
         policy, normalizer, pre_info, pretrain_s = pretrain(*pretrain_args(spec, device))
     counters = Counters()
     env = suite.make_env(spec.task, method_cls.n_envs(cfg), derive_seed(spec.suite, spec.task, spec.seed, "env"))
-    env = _wrap(env, raw_spec)
+    env = wrap_env(env, raw_spec)
     ctx = TrialContext(suite, spec.task, env_spec, budget, spec.seed, env, normalizer, policy, gen, counters,
                        derive_seed(spec.suite, spec.task, spec.seed, "groups"), not from_scratch,
                        env_seed=derive_seed(spec.suite, spec.task, spec.seed, "env"))
@@ -212,12 +215,6 @@ def _build(spec: TrialSpec):
     method = method_cls(cfg, ctx)
     move_nets(method, device)  # critics and anything else the method built
     return method, ctx, cfg, settings, pre_info, pretrain_s
-
-
-def _wrap(env, raw_spec):
-    """Apply the trial's chunk override and, for To > 1, observation history to a suite's env."""
-    env.spec = raw_spec  # act_steps may be overridden (ChunkConfig); obs_dim stays the env's own
-    return ObsHistory(env, raw_spec) if raw_spec.cond_steps > 1 else env
 
 
 def build_method(spec: TrialSpec):
@@ -232,11 +229,7 @@ def _run(spec: TrialSpec, t0: float):
     method, ctx, cfg, settings, pre_info, pretrain_s = _build(spec)
     suite, env_spec, budget = ctx.suite, ctx.spec, ctx.budget
     policy, normalizer, counters, env = ctx.policy, ctx.normalizer, ctx.counters, ctx.env
-    n_eval = min(budget.eval_episodes, getattr(suite, "max_eval_envs", 64))
-    eval_env = suite.make_env(spec.task, n_eval, derive_seed(spec.suite, spec.task, "eval-env"))
-    eval_env = _wrap(eval_env, ctx.raw_spec)
-    eval_ids = derive_seed(spec.suite, spec.task, "eval") + np.arange(budget.eval_episodes)
-    eval_gen = torch.Generator()
+    evaluator = Evaluator(suite, spec.task, ctx.raw_spec, budget.eval_episodes, spec.seed)
     records: list[dict[str, Any]] = []
     curve: list[dict[str, Any]] = []  # one row per iteration (bench.curves)
     nfe_eval = 0
@@ -246,14 +239,10 @@ def _run(spec: TrialSpec, t0: float):
         nfe_before = policy.nfe
         # common random numbers: every evaluation of a trial uses the same states and the same noise,
         # so differences between evaluation points are not sampling noise
-        eval_gen.manual_seed(derive_seed(spec.suite, spec.task, spec.seed, "eval-noise"))
         saved = ctx.generator
-        ctx.generator = eval_gen
+        ctx.generator = evaluator.generator
         te = time.perf_counter()
-        with torch.inference_mode():
-            act = lambda o: method.act(o, env_spec.eval_deterministic)  # noqa: E731
-            rets, succ, eval_steps = evaluate(eval_env, normalizer, act, eval_ids,
-                                              end_on_success=env_spec.score == "success")
+        rets, succ, eval_steps = evaluator.run(normalizer, lambda o: method.act(o, env_spec.eval_deterministic))
         ctx.generator = saved
         nfe_eval += policy.nfe - nfe_before
         norm = suite.normalized_score(spec.task, rets, succ)
@@ -271,6 +260,15 @@ def _run(spec: TrialSpec, t0: float):
     ckpt = checkpoint_path(spec, chash)
     saved = load_checkpoint(ckpt, method, ctx) if ckpt else None
     resume_exact = True
+    tid = trial_id({**asdict(spec), "config_hash": chash})
+    files = {}
+    if spec.export_dir and saved is None and "cache_key" in pre_info:
+        # the shared checkpoint, with the harness's own evaluation sampler (not the method's)
+        harness_parts = EvalParts(EVAL_SAMPLER if method.policy == "diffusion" else None)
+        files["pretrained_policy_file"] = export(spec, ctx, f"pretrained-{method.policy}-{pre_info['cache_key']}",
+                                                 method.policy, harness_parts,
+                                                 {"suite": spec.suite, "task": spec.task, "seed": spec.seed,
+                                                  "pretrain": pre_info})
     if saved is None:
         evaluate_now(0, {})
         next_eval, iteration = budget.eval_every, 0
@@ -284,7 +282,6 @@ def _run(spec: TrialSpec, t0: float):
         curve = saved.get("curve", [])
         t0 = time.perf_counter() - saved["wall_s"]
         resume_exact = ctx.restore_training_state(state_from_tensors(saved.get("training")), len(records) - 1)
-    tid = trial_id({**asdict(spec), "config_hash": chash})
     with trial_log(spec.log, spec.log_dir, run_name(tid), {**asdict(cfg), "config_hash": chash}, curve) as log:
         while counters.env_steps < budget.env_steps:
             metrics = method.train_iteration()
@@ -303,13 +300,27 @@ def _run(spec: TrialSpec, t0: float):
                 if ckpt:
                     save_checkpoint(ckpt, method, ctx, records, next_eval, iteration, nfe_eval,
                                     time.perf_counter() - t0, curve)
-    env.close(), eval_env.close()
+    env.close(), evaluator.close()
+    if spec.export_dir:
+        final = {k: records[-1][k] for k in ("env_steps", "normalized_score", "success_rate", "return_mean",
+                                             "eval_episodes")}
+        files["policy_file"] = export(spec, ctx, run_name(tid), method.policy, method.eval_parts(),
+                                      {"trial_id": tid, "suite": spec.suite, "task": spec.task, "method": spec.method,
+                                       "seed": spec.seed, "budget": spec.budget, "config_hash": chash,
+                                       "eval_sampler": method.eval_sampler, "final_evaluation": final})
     for r in records:  # a resumed trial's build time is its first process's
         r["pretrain_s"] = records[0]["pretrain_s"]
     meta = {"config_hash": chash, "config": asdict(cfg), "policy_settings": settings.as_key(),
             "pretrain": pre_info, "eval_rule": suite.eval_rule, "budget_spec": asdict(budget),
-            "resume_exact": resume_exact}
+            "resume_exact": resume_exact, **files}
     return records, meta, (None if saved is None else saved["counters"]["env_steps"]), curve
+
+
+def export(spec: TrialSpec, ctx, stem: str, family: str, parts, provenance: dict[str, Any]) -> str:
+    """The trial's policy as it is now, exported under spec.export_dir -> its path relative to the results."""
+    blob = policy_blob(family, ctx.policy, ctx.normalizer, parts, ctx.spec, ctx.raw_spec, ctx.spec.eval_deterministic,
+                       provenance)
+    return f"{Path(spec.export_dir).name}/{save_blob(Path(spec.export_dir), stem, blob)}"
 
 
 def next_eval_after(env_steps: int, next_eval: int, eval_every: int) -> int:

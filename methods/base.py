@@ -23,6 +23,7 @@ import torch
 
 from bench.config import Budget
 from bench.data import Normalizer
+from bench.export import EvalParts, act_with
 from bench.policies.diffusion import SamplerConfig
 from bench.rollout import Counters, StepCollector
 from bench.seeding import derive_seed
@@ -127,11 +128,14 @@ class Method:
         with DDPM over all K steps (natural std floored at 1e-3, no noise at the last step),
         Gaussian policies act with their mean. A method that fine-tunes another sampler returns it
         from `eval_sampler_config` (MixGRPO's and Neighbor GRPO's ODE; the README says so) and
-        overrides `act` only when evaluation needs more (DPPO's frozen early steps)."""
-        if self.policy == "diffusion":
-            return self.ctx.policy.sample(obs, self.eval_sampler_config(), train=False,
-                                          generator=self.ctx.generator).actions
-        return self.ctx.policy.sample(obs, self.ctx.generator, deterministic)[0]
+        returns more from `eval_parts` when evaluation needs it (DPPO's frozen early steps). Exported
+        policies act through the same `bench.export.act_with`, so they reproduce these actions."""
+        return act_with(self.ctx.policy, self.eval_parts(), obs, self.ctx.generator, deterministic)
+
+    def eval_parts(self) -> EvalParts:
+        """What `act` evaluates with (and what an exported policy keeps): the diffusion sampler, plus
+        any frozen network that runs the first denoising steps."""
+        return EvalParts(self.eval_sampler_config() if self.policy == "diffusion" else None)
 
     def eval_sampler_config(self) -> SamplerConfig:
         """The diffusion sampler `act` evaluates with (named by `eval_sampler`); methods that fine-tune

@@ -15,6 +15,7 @@ from dataclasses import dataclass
 import torch
 
 from bench.advantage import RunningReturnStd
+from bench.export import EvalParts
 from bench.policies.diffusion import SamplerConfig
 from bench.policies.nets import Critic
 from bench.ppo import chain_step_loss, gae_targets, mean_stats, minibatches, normalize, optimizer_step, pair_value_loss
@@ -94,8 +95,10 @@ class DPPO(Method):
         return self.actor.sample(obs, self.sampler, train=train, generator=self.ctx.generator,
                                  frozen=self.frozen, n_frozen=self.n_frozen, record_logprob=train)
 
-    def act(self, obs, deterministic=True):
-        return self._sample(obs, train=False).actions
+    def eval_parts(self):
+        """Evaluation samples like the rollouts (its std floors, the frozen copy's early steps) without noise
+        at the last step."""
+        return EvalParts(self.sampler, self.frozen, self.n_frozen)
 
     def _rollout_step(self, obs):
         out = self._sample(obs, train=True)

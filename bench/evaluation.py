@@ -1,0 +1,87 @@
+"""The harness's evaluation protocol, shared by trials and `bench eval`: one episode from each of a
+fixed list of state ids, in batches of the suite's evaluation envs, with common random numbers (the
+same noise at every evaluation of a (suite, task, seed)). Success-scored episodes end at their first
+success."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+import torch
+
+from bench.data import Normalizer
+from bench.rollout import evaluate
+from bench.seeding import derive_seed
+from suites.base import ObsHistory
+
+
+def wrap_env(env, raw_spec):
+    """Apply the trial's chunk override and, for To > 1, observation history to a suite's env."""
+    env.spec = raw_spec  # act_steps may be overridden (ChunkConfig); obs_dim stays the env's own
+    return ObsHistory(env, raw_spec) if raw_spec.cond_steps > 1 else env
+
+
+class Evaluator:
+    """Evaluation of one (suite, task, seed): its env, state ids and common-random-number generator.
+    raw_spec: the env's spec with the trial's chunk settings (observation history is applied here)."""
+
+    def __init__(self, suite, task: str, raw_spec, episodes: int, seed: int):
+        n_envs = min(episodes, getattr(suite, "max_eval_envs", 64))
+        self.env = wrap_env(suite.make_env(task, n_envs, derive_seed(suite.name, task, "eval-env")), raw_spec)
+        self.state_ids = derive_seed(suite.name, task, "eval") + np.arange(episodes)
+        self.noise_seed = derive_seed(suite.name, task, seed, "eval-noise")
+        self.generator = torch.Generator()
+        self.end_on_success = raw_spec.score == "success"
+
+    def run(self, normalizer: Normalizer, act: Callable[[torch.Tensor], torch.Tensor]
+            ) -> tuple[np.ndarray, np.ndarray, int]:
+        """-> (returns (E,), successes (E,), env steps). `act` maps normalized observations to normalized
+        chunks and draws its noise from `self.generator`, reseeded here (common random numbers)."""
+        self.generator.manual_seed(self.noise_seed)
+        with torch.inference_mode():
+            return evaluate(self.env, normalizer, act, self.state_ids, end_on_success=self.end_on_success)
+
+    def close(self) -> None:
+        self.env.close()
+
+
+def evaluate_policy(path, suite_name: str | None = None, task: str | None = None, episodes: int | None = None,
+                    seed: int | None = None) -> dict:
+    """`bench eval --protocol bench`: an exported policy under this harness's protocol. With the
+    defaults (the trial's suite, task, evaluation episodes and seed) it reproduces the trial's final
+    evaluation exactly: the same states and the same noise. -> scores and the trial's own, for comparison."""
+    from bench.config import get_budget
+    from bench.errors import UserError
+    from bench.export import load_policy
+    from bench.registry import SUITES
+
+    policy = load_policy(path)
+    prov = policy.provenance
+    final = prov.get("final_evaluation", {})
+    suite = SUITES.get(suite_name or prov["suite"])()
+    task = task or prov["task"]
+    suite.resolve_tasks(task)
+    suite.check_available()
+    own = suite.spec(task)
+    if (own.obs_dim, own.act_dim) != (policy.raw_spec.obs_dim, policy.raw_spec.act_dim):
+        raise UserError(f"the policy in {path} acts on {policy.raw_spec.obs_dim}-d observations and "
+                        f"{policy.raw_spec.act_dim}-d actions; {suite.name}/{task} has {own.obs_dim} and {own.act_dim}")
+    episodes = episodes or int(final.get("eval_episodes") or suite.budget(get_budget("quick")).eval_episodes)
+    seed = prov.get("seed", 0) if seed is None else seed
+    ev = Evaluator(suite, task, policy.raw_spec, episodes, seed)
+    policy.generator = ev.generator
+    try:
+        rets, succ, steps = ev.run(policy.normalizer, policy.act_chunk)
+    finally:
+        ev.close()
+    norm = suite.normalized_score(task, rets, succ)
+    out = {"suite": suite.name, "task": task, "episodes": episodes, "seed": seed, "protocol": "bench",
+           "normalized_score": float(norm.mean()), "success_rate": float(succ.mean()),
+           "return_mean": float(rets.mean()), "eval_env_steps": steps}
+    same_setup = (suite.name, task, episodes, seed) == (prov.get("suite"), prov.get("task"),
+                                                         final.get("eval_episodes"), prov.get("seed"))
+    if final and same_setup:
+        out["trial_final"] = {k: final[k] for k in ("normalized_score", "success_rate", "return_mean")}
+        out["reproduces_trial"] = all(out[k] == final[k] for k in out["trial_final"])
+    return out

@@ -1,0 +1,168 @@
+"""Fine-tuned policies you can keep: `<results>/policies/<run>-<sha12>.pt`, one per finished trial (and
+one per shared pretrained checkpoint), and `load_policy(path)` to use one outside the harness.
+
+A file holds plain tensors and data only (read with `torch.load(weights_only=True)`, which never
+unpickles objects): the policy family, its network config, the policy-facing dims, the weights, the
+evaluation sampler (and DPPO's frozen early-step network), the normalizer, the raw env spec (action
+chunk, observation history) and the trial's provenance. Names carry the SHA-256 of the bytes."""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import os
+from collections import deque
+from dataclasses import asdict, dataclass, fields
+from pathlib import Path
+from types import SimpleNamespace
+from typing import Any
+
+import numpy as np
+import torch
+
+from bench.data import Normalizer
+from bench.errors import UserError
+from bench.policies.diffusion import DiffusionConfig, SamplerConfig
+from bench.policies.gaussian import GaussianConfig
+
+FORMAT = 1
+
+
+@dataclass
+class EvalParts:
+    """How a method's policy acts in evaluation: the diffusion sampler (None for Gaussian policies) and,
+    for DPPO, the frozen pretrained network that runs the first n_frozen denoising steps."""
+
+    sampler: SamplerConfig | None
+    frozen: torch.nn.Module | None = None
+    n_frozen: int = 0
+
+
+def act_with(policy, parts: EvalParts, obs: torch.Tensor, generator: torch.Generator | None,
+             deterministic: bool = True) -> torch.Tensor:
+    """Evaluation action chunks (B, Ta, Da), normalized, for normalized obs (B, obs_dim): the one code path
+    behind `Method.act` and exported policies, so a reloaded policy draws exactly the same actions."""
+    if parts.sampler is not None:
+        return policy.sample(obs, parts.sampler, train=False, generator=generator, frozen=parts.frozen,
+                             n_frozen=parts.n_frozen).actions
+    return policy.sample(obs, generator, deterministic)[0]
+
+
+def _typed(cls, d: dict[str, Any]):
+    """A config dataclass from its asdict() (lists back to tuples)."""
+    return cls(**{f.name: tuple(d[f.name]) if isinstance(d[f.name], list) else d[f.name] for f in fields(cls)
+                  if f.name in d})
+
+
+def policy_blob(family: str, policy, normalizer: Normalizer, parts: EvalParts, spec, raw_spec, deterministic: bool,
+                provenance: dict[str, Any]) -> dict[str, Any]:
+    """spec: the policy-facing EnvSpec (observation history stacked), raw_spec: the env's own."""
+    return {"format": FORMAT, "family": family, "config": asdict(policy.cfg),
+            "dims": [spec.obs_dim, spec.act_dim, spec.horizon_steps, spec.act_steps],
+            "weights": policy.state_dict(), "normalizer": normalizer.state_dict(),
+            "sampler": None if parts.sampler is None else asdict(parts.sampler),
+            "frozen": None if parts.frozen is None else parts.frozen.state_dict(), "n_frozen": parts.n_frozen,
+            "deterministic": deterministic, "raw_spec": asdict(raw_spec), "provenance": provenance}
+
+
+def save_blob(out_dir: Path, stem: str, blob: dict[str, Any]) -> str:
+    """Write `blob` as <out_dir>/<stem>-<sha12>.pt (atomic; bytes independent of the file name) -> file name."""
+    buf = io.BytesIO()
+    torch.save(blob, buf)
+    data = buf.getvalue()
+    name = f"{stem}-{hashlib.sha256(data).hexdigest()[:12]}.pt"
+    out_dir.mkdir(parents=True, exist_ok=True)
+    path = out_dir / name
+    if not path.exists():
+        tmp = out_dir / f".{name}.{os.getpid()}.tmp"
+        tmp.write_bytes(data)
+        os.replace(tmp, path)
+    return name
+
+
+def read_blob(path: Path) -> dict[str, Any]:
+    """The file's contents; anything but an intact exported policy is a UserError (one line)."""
+    try:
+        blob = torch.load(Path(path), weights_only=True, map_location="cpu")
+    except FileNotFoundError:
+        raise UserError(f"no policy file {path}") from None
+    except Exception as exc:
+        raise UserError(f"{path} is not a readable exported policy ({type(exc).__name__}: it is truncated, "
+                        "tampered with or holds more than tensors and plain data); nothing was loaded") from None
+    if not isinstance(blob, dict) or blob.get("format") != FORMAT:
+        raise UserError(f"{path} is not an exported policy of format {FORMAT}")
+    return blob
+
+
+class LoadedPolicy:
+    """An exported policy. `act(obs)` takes raw simulator observations, (obs_dim,) or (B, obs_dim), and
+    returns raw actions, (act_dim,) or (B, act_dim): it normalizes, keeps the last To observations per
+    env (To copies of the first after `reset`) and executes each sampled chunk's act_steps actions one
+    per call before sampling the next. `act_chunk(obs)` is the harness's view: normalized policy-facing
+    observations in, normalized chunks out. Randomness comes from `generator` (reseed with `seed`)."""
+
+    def __init__(self, blob: dict[str, Any]):
+        from bench.pretrain import PolicySettings, build_policy
+        from suites.base import EnvSpec
+
+        self.blob, self.family = blob, blob["family"]
+        self.provenance = dict(blob["provenance"])
+        raw = {k: tuple(v) if isinstance(v, list) else v for k, v in blob["raw_spec"].items()}
+        self.raw_spec = EnvSpec(**raw)
+        cfg = _typed(DiffusionConfig if self.family == "diffusion" else GaussianConfig, blob["config"])
+        settings = PolicySettings(**{self.family: cfg})
+        obs_dim, act_dim, horizon, act_steps = blob["dims"]
+        dims = SimpleNamespace(obs_dim=obs_dim, act_dim=act_dim, horizon_steps=horizon, act_steps=act_steps)
+        self.policy = build_policy(self.family, settings, dims)
+        self.policy.load_state_dict(blob["weights"])
+        self.policy.eval()
+        frozen = None
+        if blob["frozen"] is not None:
+            frozen = self.policy.frozen_copy()
+            frozen.load_state_dict(blob["frozen"])
+        sampler = None if blob["sampler"] is None else _typed(SamplerConfig, blob["sampler"])
+        self.parts = EvalParts(sampler, frozen, int(blob["n_frozen"]))
+        n_obs, n_act = len(blob["normalizer"]["obs_low"]), len(blob["normalizer"]["act_low"])
+        self.normalizer = Normalizer(np.zeros(n_obs), np.ones(n_obs), np.zeros(n_act), np.ones(n_act))
+        self.normalizer.load_state_dict(blob["normalizer"])
+        self.deterministic = bool(blob["deterministic"])
+        self.generator = torch.Generator().manual_seed(0)
+        self._hist: list[deque] = []
+        self._queue: list[deque] = []
+
+    def seed(self, seed: int) -> None:
+        self.generator.manual_seed(seed)
+
+    @torch.inference_mode()
+    def act_chunk(self, obs: torch.Tensor) -> torch.Tensor:
+        return act_with(self.policy, self.parts, obs, self.generator, self.deterministic)
+
+    def reset(self) -> None:
+        """Forget observation history and queued actions (call at every episode start)."""
+        self._hist, self._queue = [], []
+
+    def act(self, obs) -> np.ndarray:
+        obs = np.asarray(obs, dtype=np.float64)
+        single = obs.ndim == 1
+        obs = obs[None] if single else obs
+        B, To = len(obs), self.raw_spec.cond_steps
+        fresh = len(self._hist) != B
+        if fresh:  # an episode starts with To copies of its first observation (as ObsHistory)
+            self._hist = [deque([o] * To, maxlen=To) for o in obs]
+            self._queue = [deque() for _ in range(B)]
+        need = [i for i in range(B) if not self._queue[i]]
+        for i in need if not fresh else ():  # the history holds decision-point observations only
+            self._hist[i].append(obs[i])
+        if need:
+            stacked = np.stack([np.concatenate(list(self._hist[i])) for i in need])
+            norm = self.normalizer.obs(torch.as_tensor(stacked, dtype=torch.float32))
+            chunk = self.normalizer.unact(self.act_chunk(norm)[:, : self.raw_spec.act_steps]).double().numpy()
+            for i, c in zip(need, chunk):
+                self._queue[i].extend(c)
+        out = np.stack([q.popleft() for q in self._queue])
+        return out[0] if single else out
+
+
+def load_policy(path: str | Path) -> LoadedPolicy:
+    """An exported policy from `<results>/policies/` (see LoadedPolicy)."""
+    return LoadedPolicy(read_blob(Path(path)))

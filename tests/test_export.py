@@ -1,0 +1,111 @@
+"""Exported policies: every finished trial keeps its final policy (and the shared pretrained one),
+`bench eval` reproduces the trial's final evaluation exactly, `load_policy` acts on raw observations,
+and a damaged or tampered file gets one line and exit code 2, never unpickled."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import pickle
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from bench import results as res
+from bench.cli import main
+from bench.export import load_policy
+from bench.registry import METHODS
+
+
+@pytest.fixture(scope="module")
+def sweep(tmp_path_factory):
+    """Every registered method, one smoke trial each on the toy bandit (Gaussian PPO also from scratch)."""
+    results = tmp_path_factory.mktemp("export") / "r"
+    argv = ["run", "--suite", "toy", "--tasks", "bandit", "--methods", "all", "--seeds", "1", "--budget", "smoke",
+            "--scheduler", "serial", "--results", str(results)]
+    assert main(argv) == 0
+    return results
+
+
+def _final_rows(results: Path):
+    df = res.load(results)
+    return df.sort_values("eval_index").groupby("trial_id").tail(1)
+
+
+def test_every_trial_exports_a_content_hashed_policy_named_in_its_rows(sweep):
+    rows = _final_rows(sweep)
+    assert set(rows["method"]) == set(METHODS.names())
+    for r in rows.itertuples():
+        meta = json.loads(r.meta)
+        for key in ("policy_file", "pretrained_policy_file"):
+            path = sweep / meta[key]
+            assert path.exists(), key
+            assert path.stem.endswith(hashlib.sha256(path.read_bytes()).hexdigest()[:12])
+        blob = torch.load(sweep / meta["policy_file"], weights_only=True)
+        assert blob["provenance"]["trial_id"] == r.trial_id and blob["provenance"]["method"] == r.method
+
+
+@pytest.mark.parametrize("method", METHODS.names())
+def test_bench_eval_reproduces_the_trials_final_evaluation(sweep, method, capfd):
+    row = _final_rows(sweep).set_index("method").loc[method]
+    path = sweep / json.loads(row.meta)["policy_file"]
+    assert main(["eval", "--policy", str(path), "--json"]) == 0
+    out = json.loads(capfd.readouterr().out)
+    assert out["reproduces_trial"], out
+    assert out["normalized_score"] == row.normalized_score and out["return_mean"] == row.return_mean
+
+
+def test_the_pretrained_export_scores_what_the_trials_step_0_scored(sweep, capfd):
+    df = res.load(sweep)
+    start = df[(df.method == "grpo") & (df.eval_index == 0)].iloc[0]  # grpo evaluates with the harness's DDPM
+    path = sweep / json.loads(start.meta)["pretrained_policy_file"]
+    assert main(["eval", "--policy", str(path), "--episodes", str(int(start.eval_episodes)), "--seed", "0",
+                 "--json"]) == 0
+    assert json.loads(capfd.readouterr().out)["normalized_score"] == start.normalized_score
+
+
+def test_load_policy_acts_on_raw_observations_with_history_and_chunks(sweep, monkeypatch):
+    row = _final_rows(sweep).set_index("method").loc["dppo"]
+    policy = load_policy(sweep / json.loads(row.meta)["policy_file"])
+    obs_dim, act_dim = policy.raw_spec.obs_dim, policy.raw_spec.act_dim
+    a = policy.act(np.zeros(obs_dim))
+    assert a.shape == (act_dim,) and np.all(np.isfinite(a))
+    policy.reset()
+    assert policy.act(np.zeros((3, obs_dim))).shape == (3, act_dim)
+
+    # the decision points and the stacked history LoadedPolicy feeds its network (To = 2, 2 steps a chunk)
+    policy.reset()
+    policy.raw_spec = type(policy.raw_spec)(**{**policy.raw_spec.__dict__, "cond_steps": 2, "act_steps": 2})
+    seen = []
+    monkeypatch.setattr(policy, "act_chunk", lambda o: seen.append(o.clone()) or torch.zeros(len(o), 4, act_dim))
+    monkeypatch.setattr(policy.normalizer, "obs", lambda x: x)
+    frames = [np.full(obs_dim, float(k)) for k in range(1, 6)]
+    for f in frames:
+        policy.act(f)
+    want = [np.concatenate([frames[i], frames[j]]) for i, j in ((0, 0), (0, 2), (2, 4))]
+    assert [s[0].numpy().tolist() for s in seen] == [w.tolist() for w in want]
+
+
+class _Payload:
+    def __reduce__(self):
+        return (Path.touch, (Path(self.marker),))
+
+
+def test_a_damaged_or_tampered_policy_is_one_line_and_exit_2_and_never_unpickled(sweep, tmp_path, capfd):
+    good = sweep / json.loads(_final_rows(sweep).iloc[0].meta)["policy_file"]
+    truncated = tmp_path / "truncated.pt"
+    truncated.write_bytes(good.read_bytes()[: good.stat().st_size // 2])
+    marker = tmp_path / "code-ran"
+    _Payload.marker = str(marker)
+    tampered = tmp_path / "tampered.pt"
+    blob = torch.load(good, weights_only=True)
+    blob["provenance"] = _Payload()
+    torch.save(blob, tampered, pickle_protocol=pickle.DEFAULT_PROTOCOL)
+    for path, needle in ((truncated, "not a readable exported policy"), (tampered, "not a readable exported policy"),
+                         (tmp_path / "missing.pt", "no policy file")):
+        assert main(["eval", "--policy", str(path)]) == 2
+        err = capfd.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and needle in err[0], err
+    assert not marker.exists(), "loading a policy must never run code from the file"
