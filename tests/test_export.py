@@ -13,9 +13,9 @@ import numpy as np
 import pytest
 import torch
 
+from bench import load_policy
 from bench import results as res
 from bench.cli import main
-from bench.export import load_policy
 from bench.registry import METHODS
 
 
