@@ -4,10 +4,22 @@ __version__ = "0.1.0"
 RESULTS_SCHEMA_VERSION = 2  # 2: eval_sampler, eval_env_steps, eval_s, resume_exact
 
 
-def __getattr__(name: str):
-    """The public API, imported on first use (so that `import bench` stays light)."""
-    if name in ("load_policy", "LoadedPolicy"):
-        from bench import export
+# The public API: `from bench import Method, register_method, ...`. Resolved on first use, so that
+# `import bench` stays light and the contracts' modules can import from bench themselves.
+_API = {
+    "Method": "methods.base", "GroupMethod": "methods.base", "TrialContext": "methods.base",
+    "Suite": "suites.base", "EnvSpec": "suites.base", "ChunkVecEnv": "suites.base",
+    "Budget": "bench.config", "register_method": "bench.registry", "register_suite": "bench.registry",
+    "load_policy": "bench.export", "LoadedPolicy": "bench.export",
+    "SamplerConfig": "bench.policies.diffusion", "gae_targets": "bench.ppo", "clipped_policy_loss": "bench.ppo",
+    "collect_episodes": "bench.rollout", "StepCollector": "bench.rollout",
+}
+__all__ = ["RESULTS_SCHEMA_VERSION", *_API]
 
-        return getattr(export, name)
+
+def __getattr__(name: str):
+    if name in _API:
+        import importlib
+
+        return getattr(importlib.import_module(_API[name]), name)
     raise AttributeError(f"module 'bench' has no attribute {name!r}")

@@ -5,7 +5,7 @@ convert at the env boundary and keep the trial's counters."""
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields, replace
 from typing import Any
 
 import numpy as np
@@ -52,6 +52,19 @@ def _sample(policy_fn: PolicyFn, obs: torch.Tensor):
         return policy_fn(obs)
 
 
+def ordinary_tensors(batch):
+    """A batch dataclass with every tensor (also inside dicts) cloned out of inference mode: inference
+    tensors cannot be saved for backward ("Inference tensors cannot be saved for backward")."""
+    def conv(v):
+        if isinstance(v, torch.Tensor):
+            return v.clone() if v.is_inference() else v
+        if isinstance(v, dict):
+            return {k: conv(x) for k, x in v.items()}
+        return v
+
+    return replace(batch, **{f.name: conv(getattr(batch, f.name)) for f in fields(batch)})
+
+
 class StepCollector:
     """Continuing rollouts over one vector env: episodes carry over between iterations."""
 
@@ -86,9 +99,13 @@ class StepCollector:
         per_step = self.env.num_envs * self.env.spec.act_steps
         return max(1, min(n_steps, -(-self.steps_left() // per_step)))
 
-    @torch.inference_mode()
     def collect(self, policy_fn: PolicyFn, n_steps: int) -> StepBatch:
-        """n_steps chunk steps of every env (fewer at the end of the budget, see capped_steps)."""
+        """n_steps chunk steps of every env (fewer at the end of the budget, see capped_steps). Sampled
+        under inference mode; the batch holds ordinary tensors, so losses may be built on any of them."""
+        return ordinary_tensors(self._collect(policy_fn, n_steps))
+
+    @torch.inference_mode()
+    def _collect(self, policy_fn: PolicyFn, n_steps: int) -> StepBatch:
         n_steps = self.capped_steps(n_steps)
         obs_l, rew, term, trunc, fin, extras_l = [], [], [], [], [], []
         returns, successes = [], []
@@ -133,15 +150,23 @@ class EpisodeBatch:
     env_steps: np.ndarray  # (N,) env steps of each episode
 
 
-@torch.inference_mode()
 def collect_episodes(env: ChunkVecEnv, normalizer: Normalizer, policy_fn: PolicyFn, state_ids: np.ndarray,
                      counters: Counters | None = None, keep: bool = True, active: np.ndarray | None = None,
                      max_chunk_steps: int | None = None, end_on_success: bool = False) -> EpisodeBatch:
     """Run exactly one episode in every env, env i starting from state_ids[i]. Envs whose episode
-    ended keep stepping (autoreset) but their steps are masked out and not counted.
+    ended keep stepping (autoreset) but their steps are masked out and not counted. Sampled under
+    inference mode; the batch holds ordinary tensors.
+
     active (N,) bool: envs outside it run no episode (all masked, nothing counted); max_chunk_steps:
     episodes are cut after that many chunk steps (the end of a trial's budget); end_on_success: an
     episode ends at the chunk of its first success (Meta-World's evaluator's terminate-on-success)."""
+    return ordinary_tensors(_collect_episodes(env, normalizer, policy_fn, state_ids, counters, keep, active,
+                                              max_chunk_steps, end_on_success))
+
+
+@torch.inference_mode()
+def _collect_episodes(env, normalizer, policy_fn, state_ids, counters, keep, active, max_chunk_steps,
+                      end_on_success) -> EpisodeBatch:
     n = env.num_envs
     obs = normalizer.obs(torch.as_tensor(env.reset(state_ids), dtype=torch.float32))
     alive = np.ones(n, bool) if active is None else np.asarray(active, bool).copy()

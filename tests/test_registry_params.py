@@ -247,3 +247,25 @@ def test_suite_env_contract(suite_name):
             assert not np.any(res.terminated & res.truncated)
         finally:
             env.close(), other.close()
+
+
+def test_public_api_names_resolve():
+    import bench
+
+    for name in bench.__all__:
+        assert getattr(bench, name) is not None, name
+    from bench import GroupMethod, Method, register_method  # noqa: F401 - the plug-in author's imports
+
+
+def test_collected_batches_are_ordinary_tensors_a_loss_can_be_built_on():
+    """A plug-in's loss on batch.obs.flatten(0, 1) must train (inference tensors cannot be saved for backward)."""
+    import torch
+
+    from bench.trial import TrialSpec, build_method
+
+    method, ctx = build_method(TrialSpec("toy", "bandit", "gaussian_ppo", 0, "smoke"))
+    batch = ctx.step_collector().collect(lambda o: (torch.zeros(len(o), *ctx.policy.shape), {}), 2)
+    net = torch.nn.Linear(batch.obs.shape[-1], 1)
+    net(batch.obs.flatten(0, 1)).pow(2).mean().backward()
+    assert net.weight.grad is not None and not batch.obs.is_inference()
+    ctx.env.close()
