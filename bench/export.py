@@ -4,12 +4,14 @@ one per shared pretrained checkpoint), and `load_policy(path)` to use one outsid
 A file holds plain tensors and data only (read with `torch.load(weights_only=True)`, which never
 unpickles objects): the policy family, its network config, the policy-facing dims, the weights, the
 evaluation sampler (and DPPO's frozen early-step network), the normalizer, the raw env spec (action
-chunk, observation history) and the trial's provenance. Names carry the SHA-256 of the bytes."""
+chunk, observation history) and the trial's provenance. Names carry the first 12 hex digits of the
+content's SHA-256 (`content_hash`), which loading checks."""
 
 from __future__ import annotations
 
 import hashlib
 import io
+import json
 import os
 from collections import deque
 from dataclasses import asdict, dataclass, fields
@@ -65,12 +67,41 @@ def policy_blob(family: str, policy, normalizer: Normalizer, parts: EvalParts, s
             "deterministic": deterministic, "raw_spec": asdict(raw_spec), "provenance": provenance}
 
 
+def content_hash(blob: Any) -> str:
+    """SHA-256 of a blob's content: keys in sorted order, tensors by dtype, shape and bytes, other
+    values as JSON. torch.save's bytes are no fingerprint: they carry a random serialization id and
+    depend on which equal strings happen to be one object."""
+    h = hashlib.sha256()
+
+    def feed(v):
+        if isinstance(v, dict):
+            h.update(b"{")
+            for k in sorted(v, key=str):
+                h.update(json.dumps(str(k)).encode())
+                feed(v[k])
+            h.update(b"}")
+        elif isinstance(v, list | tuple):
+            h.update(b"[")
+            for x in v:
+                feed(x)
+            h.update(b"]")
+        elif isinstance(v, torch.Tensor):
+            t = v.detach().cpu().contiguous()
+            h.update(f"T{t.dtype}{tuple(t.shape)}".encode())
+            h.update(t.view(torch.uint8).numpy().tobytes() if t.numel() else b"")
+        else:
+            h.update(json.dumps(v, sort_keys=True, default=str).encode())
+
+    feed(blob)
+    return h.hexdigest()
+
+
 def save_blob(out_dir: Path, stem: str, blob: dict[str, Any]) -> str:
-    """Write `blob` as <out_dir>/<stem>-<sha12>.pt (atomic; bytes independent of the file name) -> file name."""
+    """Write `blob` as <out_dir>/<stem>-<hash12>.pt, hash12 its content hash (atomic) -> file name."""
     buf = io.BytesIO()
     torch.save(blob, buf)
     data = buf.getvalue()
-    name = f"{stem}-{hashlib.sha256(data).hexdigest()[:12]}.pt"
+    name = f"{stem}-{content_hash(blob)[:12]}.pt"
     out_dir.mkdir(parents=True, exist_ok=True)
     path = out_dir / name
     if not path.exists():
@@ -91,6 +122,9 @@ def read_blob(path: Path) -> dict[str, Any]:
                         "tampered with or holds more than tensors and plain data); nothing was loaded") from None
     if not isinstance(blob, dict) or blob.get("format") != FORMAT:
         raise UserError(f"{path} is not an exported policy of format {FORMAT}")
+    stem_hash = Path(path).stem.rpartition("-")[2]
+    if len(stem_hash) == 12 and content_hash(blob)[:12] != stem_hash:
+        raise UserError(f"{path} does not match the content hash in its name: it was modified after export")
     return blob
 
 

@@ -4,7 +4,6 @@ and a damaged or tampered file gets one line and exit code 2, never unpickled.""
 
 from __future__ import annotations
 
-import hashlib
 import json
 import pickle
 from pathlib import Path
@@ -16,6 +15,7 @@ import torch
 from bench import load_policy
 from bench import results as res
 from bench.cli import main
+from bench.export import content_hash
 from bench.registry import METHODS
 
 
@@ -42,7 +42,7 @@ def test_every_trial_exports_a_content_hashed_policy_named_in_its_rows(sweep):
         for key in ("policy_file", "pretrained_policy_file"):
             path = sweep / meta[key]
             assert path.exists(), key
-            assert path.stem.endswith(hashlib.sha256(path.read_bytes()).hexdigest()[:12])
+            assert path.stem.endswith(content_hash(torch.load(path, weights_only=True))[:12])
         blob = torch.load(sweep / meta["policy_file"], weights_only=True)
         assert blob["provenance"]["trial_id"] == r.trial_id and blob["provenance"]["method"] == r.method
 
@@ -100,11 +100,16 @@ def test_a_damaged_or_tampered_policy_is_one_line_and_exit_2_and_never_unpickled
     marker = tmp_path / "code-ran"
     _Payload.marker = str(marker)
     tampered = tmp_path / "tampered.pt"
+    payload = torch.load(good, weights_only=True)
+    payload["provenance"] = _Payload()
+    torch.save(payload, tampered, pickle_protocol=pickle.DEFAULT_PROTOCOL)
+    edited = tmp_path / good.name  # same name, one weight changed
     blob = torch.load(good, weights_only=True)
-    blob["provenance"] = _Payload()
-    torch.save(blob, tampered, pickle_protocol=pickle.DEFAULT_PROTOCOL)
+    first = next(iter(blob["weights"]))
+    blob["weights"][first] = blob["weights"][first] + 1e-3
+    torch.save(blob, edited)
     for path, needle in ((truncated, "not a readable exported policy"), (tampered, "not a readable exported policy"),
-                         (tmp_path / "missing.pt", "no policy file")):
+                         (tmp_path / "missing.pt", "no policy file"), (edited, "does not match the content hash")):
         assert main(["eval", "--policy", str(path)]) == 2
         err = capfd.readouterr().err.strip().splitlines()
         assert len(err) == 1 and needle in err[0], err

@@ -15,12 +15,12 @@ from bench.config import BUDGETS
 from bench.data import Normalizer
 from bench.groups import budget_plan
 from bench.rollout import StepCollector, evaluate
-from bench.trial import TrialSpec, checkpoint_path, config_hash, run_trial
+from bench.trial import TIMING_COLUMNS, TrialSpec, checkpoint_path, config_hash, run_trial
 from suites.base import ChunkStep, ChunkVecEnv, EnvSpec, GymChunkVecEnv
 
 
 def _without_timing(records):
-    return [{k: v for k, v in r.items() if k not in ("wall_s", "eval_s")} for r in records]
+    return [{k: v for k, v in r.items() if k not in TIMING_COLUMNS} for r in records]
 
 
 def _run_and_resume(spec: TrialSpec, tmp_path, monkeypatch, at_eval: int = 2):

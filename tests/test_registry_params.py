@@ -14,7 +14,7 @@ import torch
 from bench.config import BUDGETS, Budget, get_budget, stable_hash
 from bench.errors import UserError
 from bench.registry import METHODS, SUITES
-from bench.trial import TrialSpec, build_method, config_hash, policy_settings, run_trial
+from bench.trial import TIMING_COLUMNS, TrialSpec, build_method, config_hash, policy_settings, run_trial
 from suites.base import EnvSpec, Suite
 
 METHOD_NAMES = METHODS.names()
@@ -35,7 +35,7 @@ def _smoke(method: str, task: str) -> dict:
 
 
 def _without_timing(records: list[dict]) -> list[dict]:
-    return [{k: v for k, v in r.items() if k not in ("wall_s", "eval_s")} for r in records]
+    return [{k: v for k, v in r.items() if k not in TIMING_COLUMNS} for r in records]
 
 
 # ---------------------------------------------------------------------------------------------

@@ -147,12 +147,19 @@ def faulty_plugins(monkeypatch):
     """Register the faulty method and suite here and, via $DIFFRL_BENCH_PLUGINS, in Ray workers."""
     monkeypatch.setenv("DIFFRL_BENCH_PLUGINS", "tests.plugins.faulty")
     monkeypatch.setenv("PYTHONPATH", f"{REPO}{os.pathsep}{os.environ.get('PYTHONPATH', '')}")
-    import tests.plugins.faulty  # noqa: F401
+    import importlib
 
+    import tests.plugins.faulty
+
+    def unregister():
+        for name in ("nan_ppo", "hungry_ppo"):
+            METHODS._items.pop(name, None)
+        SUITES._items.pop("toy_crash", None)
+
+    unregister()
+    importlib.reload(tests.plugins.faulty)  # registers again for each test that uses it
     yield
-    METHODS._items.pop("nan_ppo", None)
-    METHODS._items.pop("hungry_ppo", None)
-    SUITES._items.pop("toy_crash", None)
+    unregister()
 
 
 def test_nan_and_crashing_trials_are_isolated(faulty_plugins, tmp_path):
