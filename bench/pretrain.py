@@ -150,6 +150,7 @@ def pretrain(suite, task: str, spec, family: str, settings: PolicySettings, step
         return blob["info"]
 
     what = f"{suite.name}/{task} pretrained {family} policy"
+    built: list[float] = []  # the seconds of a build by this call
 
     def build(p):
         t0 = time.perf_counter()
@@ -157,17 +158,15 @@ def pretrain(suite, task: str, spec, family: str, settings: PolicySettings, step
         info = _fit(policy, normalizer, episodes, spec, settings.pretrain, steps, seed,
                     f"{suite.name}/{task} {family} policy (seed {seed})")
         policy.to_device("cpu")
-        info["build_s"] = time.perf_counter() - t0
+        built.append(time.perf_counter() - t0)  # a timing: kept out of the (deterministic) cache entry
         info["device"] = torch.device(device).type
         info.update(cache_key=key, demo_key=demo_key, demo_quality=demo_quality(episodes))
         tmp = p.with_suffix(f".tmp{os.getpid()}")
         torch.save({"policy": policy.state_dict(), "normalizer": normalizer.state_dict(), "info": info}, tmp)
         os.replace(tmp, p)
 
-    built = []
-    info = dict(load_or_build(path, load, lambda p: (build(p), built.append(True)), what))
-    build_s = info.pop("build_s", 0.0)  # a timing, kept out of the (deterministic) info
-    return policy, normalizer, info, (build_s if built else 0.0)
+    info = dict(load_or_build(path, load, build, what))
+    return policy, normalizer, info, (built[0] if built else 0.0)
 
 
 def _fit(policy, normalizer, episodes, spec, cfg: PretrainConfig, steps: int, seed: int, what: str = "") -> dict:

@@ -257,18 +257,18 @@ def _run(spec: TrialSpec, t0: float):
             "metrics": {k: float(v) for k, v in metrics.items()},
         })
 
-    ckpt = checkpoint_path(spec, chash)
-    saved = load_checkpoint(ckpt, method, ctx) if ckpt else None
-    resume_exact = True
     tid = trial_id({**asdict(spec), "config_hash": chash})
     files = {}
-    if spec.export_dir and saved is None and "cache_key" in pre_info:
+    if spec.export_dir and "cache_key" in pre_info:  # before a checkpoint replaces the pretrained weights
         # the shared checkpoint, with the harness's own evaluation sampler (not the method's)
         harness_parts = EvalParts(EVAL_SAMPLER if method.policy == "diffusion" else None)
         files["pretrained_policy_file"] = export(spec, ctx, f"pretrained-{method.policy}-{pre_info['cache_key']}",
                                                  method.policy, harness_parts,
                                                  {"suite": spec.suite, "task": spec.task, "seed": spec.seed,
                                                   "pretrain": pre_info})
+    ckpt = checkpoint_path(spec, chash)
+    saved = load_checkpoint(ckpt, method, ctx) if ckpt else None
+    resume_exact = True
     if saved is None:
         evaluate_now(0, {})
         next_eval, iteration = budget.eval_every, 0

@@ -17,7 +17,7 @@ import torch
 
 from bench import results as res
 from bench.config import get_budget
-from bench.curves import CURVE_COLUMNS, load_curves, run_name
+from bench.curves import CURVE_COLUMNS, CURVES_FILE, load_curves, run_name
 from bench.registry import METHODS, SUITES
 from bench.scheduler import build_grid, run_sweep
 from bench.trial import VOLATILE_COLUMNS
@@ -209,7 +209,7 @@ def test_a_full_disk_stops_the_sweep_with_one_line_and_loses_nothing(reference, 
 
     def to_parquet(self, path, *args, **kwargs):
         calls.append(path)
-        if len(calls) == 2:
+        if len(calls) == 4:  # each trial writes its curves, then its results: this is the 2nd results write
             Path(path).write_bytes(b"half a table")
             raise OSError(errno.ENOSPC, "No space left on device")
         return real(self, path, *args, **kwargs)
@@ -220,7 +220,7 @@ def test_a_full_disk_stops_the_sweep_with_one_line_and_loses_nothing(reference, 
     errors = [line for line in capfd.readouterr().err.splitlines() if line.startswith("bench: error:")]
     assert rc == 1 and len(errors) == 1 and "no space left writing" in errors[0] and "rerun" in errors[0]
     assert res.load(results)["trial_id"].nunique() == 1
-    assert sorted(p.name for p in results.iterdir() if p.is_file()) == [".lock", res.RESULTS_FILE]
+    assert sorted(p.name for p in results.iterdir() if p.is_file()) == [".lock", CURVES_FILE, res.RESULTS_FILE]
     monkeypatch.undo()
     assert main(SWEEP + ["--results", str(results)]) == 0
     pd.testing.assert_frame_equal(_table(results), reference)
