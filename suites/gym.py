@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import json
 import os
+import sys
 import time
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
@@ -25,7 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from bench.config import Budget, stable_hash
-from bench.data import Episode, cache_dir
+from bench.data import Episode, cache_dir, file_sha256
 from bench.progress import note
 from bench.registry import register_suite
 from suites.base import EnvSpec, GymChunkVecEnv, Suite, preserved_global_rng
@@ -105,23 +106,53 @@ def _band_distance(ret: float, band: tuple[float, float]) -> float:
 
 
 def expert(task: str, recipe: ExpertRecipe, log=note) -> tuple[Path, dict]:
-    """Train (or load from cache) the expert for `recipe`; -> (chosen checkpoint, its record)."""
+    """Train (or load from cache) the expert for `recipe`; -> (chosen checkpoint, its record). A cached
+    expert is verified first (its record readable, the chosen checkpoint's SHA-256 as recorded); a
+    damaged one is moved aside, retrained (seeded: the same weights) and reported in one warning line."""
     import fcntl
 
     root = cache_dir() / "experts" / "gym" / task / stable_hash(asdict(recipe))
-    root.mkdir(parents=True, exist_ok=True)
+    root.parent.mkdir(parents=True, exist_ok=True)
     chosen = root / "chosen.json"
-    with open(root / ".lock", "w") as lock:  # parallel trials of one task train it once
+    with open(root.with_name(root.name + ".lock"), "w") as lock:  # parallel trials of one task train it once
         fcntl.flock(lock, fcntl.LOCK_EX)
+        problem = expert_problem(root) if chosen.exists() else ""
+        if problem:
+            aside = root.with_name(f"{root.name}.corrupt-{time.strftime('%Y%m%d%H%M%S')}")
+            os.replace(root, aside)
+            print(f"bench: warning: the cached {recipe.env_id} expert is damaged ({problem}); moved to "
+                  f"{aside.name} and retrained", file=sys.stderr, flush=True)
         if not chosen.exists():
+            root.mkdir(parents=True, exist_ok=True)
             log(f"training the SB3 PPO expert for {recipe.env_id} (cached under {root})")
             with preserved_global_rng():
                 info = _train(recipe, root, log)
+            info["sha256"] = file_sha256(root / f"ckpt_{info['chosen_steps']}.zip")
             tmp = chosen.with_suffix(f".tmp{os.getpid()}")
             tmp.write_text(json.dumps(info, indent=2))
             os.replace(tmp, chosen)
     info = json.loads(chosen.read_text())
     return root / f"ckpt_{info['chosen_steps']}.zip", info
+
+
+def expert_problem(root: Path) -> str:
+    """What is wrong with the cached expert in `root` ("" if nothing): its record or chosen checkpoint."""
+    import zipfile
+
+    try:
+        info = json.loads((root / "chosen.json").read_text())
+        path = root / f"ckpt_{int(info['chosen_steps'])}.zip"
+    except Exception as exc:
+        return f"chosen.json unreadable: {type(exc).__name__}"
+    if not path.exists():
+        return f"{path.name} missing"
+    if "sha256" in info:  # recorded since experts are verified; older entries get a zip check
+        return "" if file_sha256(path) == info["sha256"] else f"{path.name} does not match its SHA-256"
+    try:
+        with zipfile.ZipFile(path) as z:
+            return "" if z.testzip() is None else f"{path.name} has a corrupt member"
+    except Exception as exc:
+        return f"{path.name} unreadable: {type(exc).__name__}"
 
 
 def _train(recipe: ExpertRecipe, root: Path, log) -> dict:

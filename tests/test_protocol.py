@@ -187,3 +187,27 @@ def test_corrupt_cache_entries_are_rebuilt_with_the_same_bits(tmp_path, monkeypa
     flipped[len(flipped) // 2] ^= 0xFF
     demos.write_bytes(bytes(flipped))
     assert run_trial(spec)["status"] == "ok" and demos.read_bytes() == demo_bytes
+
+
+def test_a_damaged_gym_expert_is_moved_aside_and_retrained_to_the_same_weights(tmp_path, monkeypatch, capfd):
+    pytest.importorskip("stable_baselines3")
+    from stable_baselines3 import PPO
+
+    from suites.gym import GymSuite, expert
+
+    monkeypatch.setenv("DIFFRL_BENCH_CACHE", str(tmp_path))
+    suite = GymSuite()
+    suite.smoke = True  # the tiny 4,096-step expert
+    recipe = suite.recipe("hopper")
+    path, _ = expert("hopper", recipe)
+    weights = PPO.load(path, device="cpu").policy.state_dict()
+    demos = suite.demos("hopper", 2, 0)
+    path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])  # truncated
+    capfd.readouterr()
+    healed, _ = expert("hopper", recipe)
+    assert "warning: the cached Hopper-v5 expert is damaged" in capfd.readouterr().err
+    assert list((tmp_path / "experts" / "gym" / "hopper").glob("*.corrupt-*"))
+    again = PPO.load(healed, device="cpu").policy.state_dict()
+    assert set(again) == set(weights) and all(torch.equal(weights[k], again[k]) for k in weights)
+    for a, b in zip(demos, suite.demos("hopper", 2, 0)):
+        assert np.array_equal(a.observations, b.observations) and np.array_equal(a.actions, b.actions)
