@@ -88,3 +88,38 @@ def test_report_writes_a_diagnostics_page_per_suite_and_method(tmp_path):
         assert f"## toy / smoke / {method}" in page
         assert (out / "figures" / f"diag_toy_smoke_{method}.png").stat().st_size > 1000
     assert "data:image/png;base64," in (out / "diagnostics.html").read_text()
+
+
+def test_wandb_logger_calls_follow_the_wandb_api_offline(tmp_path, monkeypatch):
+    """W&B is not installable here (the registry's `wandb` is an unrelated package): a recording stand-in
+    checks what the logger sends: one offline run per trial named by its trial id, the effective config,
+    every curve row and evaluation at its env step, and finish()."""
+    import importlib.machinery
+    import sys
+    import types
+
+    calls = []
+
+    class Run:
+        def log(self, data, step):
+            calls.append(("log", dict(data), step))
+
+        def finish(self):
+            calls.append(("finish",))
+
+    fake = types.ModuleType("wandb")
+    fake.__spec__ = importlib.machinery.ModuleSpec("wandb", None)
+    fake.init = lambda **kw: calls.append(("init", kw)) or Run()
+    monkeypatch.setitem(sys.modules, "wandb", fake)
+    monkeypatch.delenv("WANDB_MODE", raising=False)
+    results = tmp_path / "r"
+    assert main(SWEEP[:6] + ["dppo"] + SWEEP[7:] + ["--results", str(results), "--log", "wandb"]) == 0
+    (tid,) = set(res.load(results)["trial_id"])
+    inits = [c[1] for c in calls if c[0] == "init"]
+    assert len(inits) == 1 and inits[0]["mode"] == "offline" and inits[0]["id"] == inits[0]["name"] == run_name(tid)
+    assert inits[0]["config"]["config_hash"] == tid.split("/")[-1] and inits[0]["resume"] == "allow"
+    curve = load_curves(results)
+    train = [c for c in calls if c[0] == "log" and any(k.startswith("train/") for k in c[1])]
+    assert [c[2] for c in train] == list(curve["env_steps"])
+    evals = [c for c in calls if c[0] == "log" and "eval/normalized_score" in c[1]]
+    assert len(evals) == len(res.load(results)) - 1 and calls[-1] == ("finish",)
