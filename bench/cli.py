@@ -263,17 +263,15 @@ def cmd_perf(args) -> None:
 
 
 def cmd_eval(args) -> int:
-    from bench.evaluation import evaluate_policy
+    from bench.evaluation import evaluate_policy, official_evaluate_policy
 
-    if args.protocol == "official":
-        raise UserError("--protocol official (the simulators' own evaluators) is not available yet; "
-                        "use --protocol bench")
     episodes = None if args.episodes is None else _positive_int(args.episodes, "--episodes")
     try:
         seed = None if args.seed is None else int(args.seed)
     except ValueError:
         raise UserError(f"--seed must be an integer, got {args.seed!r}") from None
-    out = evaluate_policy(args.policy, args.suite, args.task, episodes, seed)
+    run = official_evaluate_policy if args.protocol == "official" else evaluate_policy
+    out = run(args.policy, args.suite, args.task, episodes, seed)
     if args.json:
         print(json.dumps(out, indent=2))
         return 0

@@ -85,3 +85,37 @@ def evaluate_policy(path, suite_name: str | None = None, task: str | None = None
         out["trial_final"] = {k: final[k] for k in ("normalized_score", "success_rate", "return_mean")}
         out["reproduces_trial"] = all(out[k] == final[k] for k in out["trial_final"])
     return out
+
+
+class PolicyAgent:
+    """An exported policy in the shape simulators' evaluators call: `eval_action(obs)` on raw batched
+    observations, `reset(mask)` at episode ends (clearing those envs' chunk buffers and history)."""
+
+    def __init__(self, policy):
+        self.policy = policy
+
+    def eval_action(self, obs):
+        return self.policy.act(obs)
+
+    def reset(self, env_mask):
+        self.policy.reset(env_mask)
+
+
+def official_evaluate_policy(path, suite_name: str | None = None, task: str | None = None,
+                             episodes: int | None = None, seed: int | None = None) -> dict:
+    """`bench eval --protocol official`: the policy under the suite's own evaluator."""
+    from bench.export import load_policy
+    from bench.registry import SUITES
+
+    policy = load_policy(path)
+    prov = policy.provenance
+    suite = SUITES.get(suite_name or prov["suite"])()
+    task = task or prov["task"]
+    suite.resolve_tasks(task)
+    seed = prov.get("seed", 0) if seed is None else seed
+    policy.seed(derive_seed(suite.name, task, seed, "official-eval-noise"))
+    episodes = episodes or 50
+    out = suite.official_evaluation(task, PolicyAgent(policy), episodes, seed)
+    score = 100.0 * out["success_rate"] if suite.spec(task).score == "success" else float("nan")
+    return {"suite": suite.name, "task": task, "seed": seed, "protocol": "official", "normalized_score": score,
+            **out}

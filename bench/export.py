@@ -161,7 +161,7 @@ class LoadedPolicy:
         self.normalizer.load_state_dict(blob["normalizer"])
         self.deterministic = bool(blob["deterministic"])
         self.generator = torch.Generator().manual_seed(0)
-        self._hist: list[deque] = []
+        self._hist: list[deque | None] = []
         self._queue: list[deque] = []
 
     def seed(self, seed: int) -> None:
@@ -171,9 +171,16 @@ class LoadedPolicy:
     def act_chunk(self, obs: torch.Tensor) -> torch.Tensor:
         return act_with(self.policy, self.parts, obs, self.generator, self.deterministic)
 
-    def reset(self) -> None:
-        """Forget observation history and queued actions (call at every episode start)."""
-        self._hist, self._queue = [], []
+    def reset(self, mask=None) -> None:
+        """Forget observation history and queued actions (call at every episode start): of every env, or
+        of the envs where `mask` (B,) is true; their next observation starts a new episode."""
+        if mask is None:
+            self._hist, self._queue = [], []
+            return
+        for i in np.flatnonzero(np.asarray(mask, bool)):
+            if i < len(self._queue):
+                self._queue[i].clear()
+                self._hist[i] = None
 
     def act(self, obs) -> np.ndarray:
         obs = np.asarray(obs, dtype=np.float64)
@@ -186,7 +193,10 @@ class LoadedPolicy:
             self._queue = [deque() for _ in range(B)]
         need = [i for i in range(B) if not self._queue[i]]
         for i in need if not fresh else ():  # the history holds decision-point observations only
-            self._hist[i].append(obs[i])
+            if self._hist[i] is None:  # reset: a new episode in env i
+                self._hist[i] = deque([obs[i]] * To, maxlen=To)
+            else:
+                self._hist[i].append(obs[i])
         if need:
             stacked = np.stack([np.concatenate(list(self._hist[i])) for i in need])
             norm = self.normalizer.obs(torch.as_tensor(stacked, dtype=torch.float32))

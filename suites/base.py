@@ -284,6 +284,14 @@ class Suite(ABC):
         """Suite-wide policy architecture settings (shared by every method, part of the cache key)."""
         return {}
 
+    def official_evaluation(self, task: str, agent, episodes: int, seed: int) -> dict[str, Any]:
+        """The simulator's own evaluator on `agent` (`eval_action(obs (B, obs_dim)) -> actions (B, act_dim)`,
+        `reset(mask (B,))`), raw observations and actions -> {"success_rate", "return_mean", "episodes", ...}.
+        Suites without one raise UserError (`bench eval --protocol official`)."""
+        from bench.errors import UserError
+
+        raise UserError(f"suite {self.name!r} has no official evaluator; use --protocol bench")
+
     def speedups(self) -> dict[str, Callable[[bool], None]]:
         """Bit-identical speed-ups this suite installs, by name, each a switch(enabled): `bench perf`
         measures the env ceiling with each off and on in the same run."""

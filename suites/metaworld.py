@@ -143,6 +143,34 @@ class MetaWorldSuite(Suite):
         return GymChunkVecEnv(envs, self.spec(task), seed, lambda env, s: reset_to(env, tasks, s),
                               snapshot_fn=gym_mujoco_snapshot, restore_fn=gym_mujoco_restore)
 
+    def official_evaluation(self, task, agent, episodes, seed):
+        """`metaworld.evaluation.evaluation` on an MT1 vector env of one env with pseudorandom task
+        selection, so `episodes` (a multiple of 50) cover every goal equally. Two settings make it run
+        with metaworld 3.1.1 and gymnasium 1.4: autoreset in the same step (the evaluator reads
+        `final_info`, which the default next-step autoreset never sets) and a new task at every reset
+        (else the first reset finds no task set and fails in `_get_state_rand_vec`)."""
+        import gymnasium as gym
+        from metaworld.evaluation import evaluation
+
+        self.check_available()
+        if episodes % 50:
+            from bench.errors import UserError
+
+            raise UserError(f"Meta-World's official evaluation runs a multiple of 50 episodes (one per goal), "
+                            f"got {episodes}")
+        if not _contacts_chosen:
+            use_fast_contacts(True)
+        envs = gym.make_vec("Meta-World/MT1", env_name=task, vector_strategy="sync", num_envs=1, seed=seed,
+                            task_select="pseudorandom",
+                            vector_kwargs={"autoreset_mode": gym.vector.AutoresetMode.SAME_STEP})
+        try:
+            envs.call("toggle_sample_tasks_on_reset", True)
+            success, mean_return, _, returns = evaluation(agent, envs, num_episodes=episodes)
+        finally:
+            envs.close()
+        return {"success_rate": float(success), "return_mean": float(mean_return), "episodes": episodes,
+                "evaluator": "metaworld.evaluation.evaluation (MT1, pseudorandom tasks, 1 env, same-step autoreset)"}
+
     def demo_provenance(self, task):
         return {"expert": f"metaworld.policies.ENV_POLICY_MAP[{task!r}]", "action_noise_std": NOISE_STD,
                 "clip": [-1, 1], "horizon": HORIZON, "success_tail": SUCCESS_TAIL,

@@ -114,3 +114,43 @@ def test_a_damaged_or_tampered_policy_is_one_line_and_exit_2_and_never_unpickled
         err = capfd.readouterr().err.strip().splitlines()
         assert len(err) == 1 and needle in err[0], err
     assert not marker.exists(), "loading a policy must never run code from the file"
+
+
+def test_metaworld_official_and_bench_protocols_agree(tmp_path, capfd):
+    """A Meta-World policy under `metaworld.evaluation.evaluation` (one episode per goal of MT1(seed=0),
+    shuffled) and under the harness's protocol (the same 50 goals in order): with a deterministic
+    policy the success rates must agree within sampling error; the noisy scripted expert wrapped as an
+    agent scores what its demonstrations did."""
+    pytest.importorskip("metaworld")
+    import math
+
+    from metaworld.policies import ENV_POLICY_MAP
+
+    from bench.evaluation import evaluate_policy, official_evaluate_policy
+    from bench.pretrain import get_demos
+    from bench.registry import SUITES
+
+    results = tmp_path / "r"
+    assert main(["run", "--suite", "metaworld", "--tasks", "reach-v3", "--methods", "gaussian_ppo", "--seeds", "1",
+                 "--budget", "smoke", "--scheduler", "serial", "--results", str(results)]) == 0
+    path = results / json.loads(_final_rows(results).iloc[0].meta)["policy_file"]
+    ours, official = evaluate_policy(path, episodes=50), official_evaluate_policy(path, episodes=50)
+    p = (ours["success_rate"] + official["success_rate"]) / 2
+    assert abs(ours["success_rate"] - official["success_rate"]) <= 3 * math.sqrt(2 * p * (1 - p) / 50) + 1e-9
+    assert main(["eval", "--policy", str(path), "--protocol", "official", "--episodes", "30"]) == 2
+    assert "multiple of 50" in capfd.readouterr().err
+
+    suite, task = SUITES.get("metaworld")(), "push-v3"
+    rng, expert = np.random.default_rng(0), ENV_POLICY_MAP[task]()
+
+    class NoisyExpert:
+        def eval_action(self, obs):
+            return np.clip(np.stack([expert.get_action(o) for o in obs]) + rng.normal(0, 0.3, (len(obs), 4)), -1, 1)
+
+        def reset(self, mask):
+            pass
+
+    got = suite.official_evaluation(task, NoisyExpert(), 50, 0)["success_rate"]
+    demos, _ = get_demos(suite, task, 50)
+    want = float(np.mean([d.success for d in demos]))
+    assert abs(got - want) <= 3 * math.sqrt(want * (1 - want) * (1 / 50 + 1 / 50)) + 0.02, (got, want)
