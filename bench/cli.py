@@ -82,6 +82,9 @@ def _parser() -> argparse.ArgumentParser:
     ev.add_argument("--episodes", default=None, help="default: the trial's evaluation episodes")
     ev.add_argument("--seed", default=None, help="noise seed (default: the trial's seed)")
     ev.add_argument("--protocol", default="bench", choices=["bench", "official"])
+    ev.add_argument("--video", default=None, metavar="DIR",
+                    help="also render the first evaluation episodes offscreen to DIR as GIFs")
+    ev.add_argument("--video-episodes", default="3", metavar="K")
     ev.add_argument("--json", action="store_true")
     return p
 
@@ -263,6 +266,10 @@ def cmd_perf(args) -> None:
 
 
 def cmd_eval(args) -> int:
+    if args.video:
+        from bench.video import select_gl
+
+        select_gl()  # before MuJoCo is imported
     from bench.evaluation import evaluate_policy, official_evaluate_policy
 
     episodes = None if args.episodes is None else _positive_int(args.episodes, "--episodes")
@@ -272,6 +279,19 @@ def cmd_eval(args) -> int:
         raise UserError(f"--seed must be an integer, got {args.seed!r}") from None
     run = official_evaluate_policy if args.protocol == "official" else evaluate_policy
     out = run(args.policy, args.suite, args.task, episodes, seed)
+    if args.video:
+        import numpy as np
+
+        from bench.export import load_policy
+        from bench.registry import SUITES
+        from bench.seeding import derive_seed
+        from bench.video import record
+
+        k = _positive_int(args.video_episodes, "--video-episodes")
+        suite = SUITES.get(out["suite"])()
+        ids = derive_seed(suite.name, out["task"], "eval") + np.arange(k)  # the first evaluation states
+        out["videos"] = [str(p) for p in record(load_policy(args.policy), suite, out["task"], ids,
+                                                Path(args.video), out["seed"])]
     if args.json:
         print(json.dumps(out, indent=2))
         return 0
@@ -282,6 +302,8 @@ def cmd_eval(args) -> int:
         line += ("; identical to the trial's final evaluation" if out["reproduces_trial"] else
                  f"; the trial's final evaluation was {out['trial_final']['normalized_score']:.2f}")
     print(line)
+    for p in out.get("videos", []):
+        print(f"video: {p}")
     return 0
 
 

@@ -8,3 +8,13 @@ if [ ! -x .venv/bin/python ]; then python3 -m venv .venv; fi
 .venv/bin/pip install -q --upgrade pip
 .venv/bin/pip install -q torch==2.13.0
 .venv/bin/pip install -q -e ".[test]"
+# headless rendering for `bench eval --video` (MuJoCo's OSMesa backend), a Debian package
+if ! ldconfig -p 2>/dev/null | grep -q libOSMesa; then
+  if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then
+    (DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libosmesa6 >/dev/null 2>&1 \
+      || (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libosmesa6 >/dev/null)) \
+      || echo "warning: could not install libosmesa6; bench eval --video needs it"
+  else
+    echo "warning: libOSMesa is missing (apt-get install libosmesa6); bench eval --video needs it"
+  fi
+fi

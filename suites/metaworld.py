@@ -110,6 +110,7 @@ class MetaWorldSuite(Suite):
     eval_rule = ("one 500-step episode per fixed state id (MT1 train task id % 50); "
                  "success = info['success'] at any step")
     max_eval_envs = 10
+    video_camera = ("corner2", True)  # Meta-World's cameras render upside down
     requires = (("metaworld", "metaworld==3.1.1"),)
 
     def spec(self, task):

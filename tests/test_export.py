@@ -140,6 +140,26 @@ def test_metaworld_official_and_bench_protocols_agree(tmp_path, capfd):
     assert main(["eval", "--policy", str(path), "--protocol", "official", "--episodes", "30"]) == 2
     assert "multiple of 50" in capfd.readouterr().err
 
+    # --video: offscreen frames (a fresh process: MuJoCo picks its GL backend when first imported)
+    import subprocess
+    import sys
+
+    from PIL import Image
+
+    out = subprocess.run([sys.executable, "-m", "bench.cli", "eval", "--policy", str(path), "--episodes", "10",
+                          "--video", str(tmp_path / "video"), "--video-episodes", "2"], capture_output=True, text=True,
+                         timeout=300)
+    assert out.returncode == 0, out.stderr
+    gifs = sorted((tmp_path / "video").glob("*.gif"))
+    assert [g.name for g in gifs] == ["metaworld_reach-v3_episode0.gif", "metaworld_reach-v3_episode1.gif"]
+    with Image.open(gifs[0]) as im:
+        frames = []
+        for i in range(im.n_frames):
+            im.seek(i)
+            frames.append(np.asarray(im.convert("RGB"), dtype=np.int16))
+    assert len(frames) > 1 and frames[0].shape == (240, 320, 3) and frames[0].std() > 10  # a scene, not a blank
+    assert np.abs(frames[-1] - frames[0]).mean() > 0.5  # the arm moved
+
     suite, task = SUITES.get("metaworld")(), "push-v3"
     rng, expert = np.random.default_rng(0), ENV_POLICY_MAP[task]()
 
