@@ -106,6 +106,10 @@ class Method:
     eval_sampler: ClassVar[str] = "ddpm"
     # policy settings (e.g. network sizes) for `init=scratch`, applied before the user's policy.* overrides
     scratch_policy: ClassVar[dict[str, Any]] = {}
+    # attributes that state_dict() leaves out because __init__ rebuilds them from the config and the
+    # context on resume (samplers, collectors, parameter lists); every other attribute is checkpointed,
+    # and a test fails on one that is neither (see state_dict)
+    transient: ClassVar[tuple[str, ...]] = ("sampler", "collector")
 
     def __init__(self, cfg: Any, ctx: TrialContext):
         self.cfg, self.ctx = cfg, ctx

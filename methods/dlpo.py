@@ -71,6 +71,7 @@ def batch_advantages(scores: np.ndarray, clip: float, eps: float = 1e-8) -> np.n
 @register_method("dlpo")
 class DLPO(GroupMethod):
     Config = DLPOConfig
+    transient = (*GroupMethod.transient, "demos")  # the training split of the cached demos
     policy = "diffusion"
     def __init__(self, cfg: DLPOConfig, ctx):
         super().__init__(cfg, ctx)

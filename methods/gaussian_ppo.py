@@ -50,6 +50,7 @@ class GaussianPPOConfig:
 @register_method("gaussian_ppo")
 class GaussianPPO(Method):
     Config = GaussianPPOConfig
+    transient = (*Method.transient, "actor_params", "clip_params")  # references to the policy's parameters
     eval_sampler = "gaussian-mean"
     policy = "gaussian"
     presets = {

@@ -73,6 +73,7 @@ def flash_timesteps(ts: torch.Tensor, end: int, compress: float) -> torch.Tensor
 @register_method("mix_grpo")
 class MixGRPO(GRPO):
     Config = MixGRPOConfig
+    transient = (*GRPO.transient, "reference")  # a frozen copy of the pretrained policy, rebuilt in __init__
     eval_sampler = "ode"
 
     def __init__(self, cfg, ctx):

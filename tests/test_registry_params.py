@@ -269,3 +269,16 @@ def test_collected_batches_are_ordinary_tensors_a_loss_can_be_built_on():
     net(batch.obs.flatten(0, 1)).pow(2).mean().backward()
     assert net.weight.grad is not None and not batch.obs.is_inference()
     ctx.env.close()
+
+
+@pytest.mark.parametrize("method", METHOD_NAMES)
+def test_every_method_attribute_is_checkpointed_or_declared_transient(method):
+    """An attribute a checkpoint misses would make a resumed trial diverge: each one is saved by
+    state_dict(), is the shared policy, or is declared in `transient` (rebuilt by __init__)."""
+    m, ctx = build_method(TrialSpec("toy", "bandit", method, 0, "smoke"))
+    m.train_iteration()  # attributes created on the first iteration count too
+    saved = m.state_dict()
+    left = [k for k, v in vars(m).items()
+            if k not in ("ctx", "cfg") and k not in saved and v is not ctx.policy and k not in m.transient]
+    assert not left, f"{method}: {left} are neither checkpointed nor declared transient"
+    ctx.env.close()
