@@ -101,9 +101,9 @@ def _positive_int(text: str, what: str) -> int:
 
 def cmd_list(args) -> None:
     from bench.config import BUDGETS
+    from bench.overrides import resolve_config
     from bench.plan import schedule
     from bench.registry import METHODS, SUITES
-    from bench.trial import resolve_config
 
     suites = {}
     for n in SUITES.names():
@@ -140,9 +140,9 @@ def cmd_list(args) -> None:
 
 def cmd_run(args) -> int:
     from bench.config import get_budget, parse_sets
+    from bench.overrides import resolve_budget
     from bench.registry import METHODS, SUITES
     from bench.scheduler import build_grid, run_sweep
-    from bench.trial import resolve_budget
 
     suite = SUITES.get(args.suite)()
     get_budget(args.budget)
@@ -161,7 +161,7 @@ def cmd_run(args) -> int:
         raise UserError("--gpus-per-trial must be >= 0")
     if args.memory_per_trial is not None and not args.memory_per_trial > 0:
         raise UserError(f"--memory-per-trial must be a positive number of MB, got {args.memory_per_trial:g}")
-    from bench.trial import resolve_device
+    from bench.device import resolve_device
 
     resolve_device(args.device, local=not (args.scheduler == "ray" and args.ray_address))  # remote GPUs: theirs
     from bench.curves import parse_loggers

@@ -87,8 +87,8 @@ def _in_subprocess(spec: TrialSpec, iterations: int) -> dict[str, Any]:
 
 def run_perf(suite_name: str, tasks: list[str], methods: list[str], budget: str = "quick", iterations: int = 2,
              overrides: tuple = (), log=print) -> dict[str, Any]:
+    from bench.overrides import trial_config
     from bench.registry import SUITES
-    from bench.trial import trial_config
 
     suite = SUITES.get(suite_name)()
     out: dict[str, Any] = {"suite": suite_name, "budget": budget, "threads": 1, "ceilings": {}, "methods": []}

@@ -9,7 +9,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from bench.trial import TrialSpec, next_eval_after, pretrain_args, trial_config
+from bench.overrides import trial_config
+from bench.trial import TrialSpec, next_eval_after, pretrain_args
 
 REPO = Path(__file__).resolve().parent.parent
 

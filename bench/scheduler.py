@@ -16,9 +16,11 @@ from pathlib import Path
 from typing import Any
 
 from bench import results as res
+from bench.checkpoint import checkpoint_path
 from bench.curves import curves_frame, load_curves, merge_curves, write_curves
 from bench.errors import UserError
-from bench.trial import TrialSpec, checkpoint_path, config_hash, run_trial, validate_spec
+from bench.overrides import config_hash, validate_spec
+from bench.trial import TrialSpec, run_trial
 
 
 def git_revision() -> str:

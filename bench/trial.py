@@ -4,33 +4,30 @@ schedule -> records. Runs the same in-process (serial) or inside a Ray worker.""
 from __future__ import annotations
 
 import math
-import os
 import platform
-import random
 import time
 import traceback
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
 
 import bench
-from bench.config import Budget, apply_overrides, customize_budget, get_budget, stable_hash
+from bench.checkpoint import checkpoint_path, load_checkpoint, save_checkpoint
 from bench.curves import curve_row, run_name, trial_log
 from bench.data import Normalizer
-from bench.errors import UserError
+from bench.device import move_nets, resolve_device
 from bench.evaluation import Evaluator, wrap_env
 from bench.export import EvalParts, policy_blob, save_blob
 from bench.memory import memory_limit
-from bench.pretrain import PolicySettings, build_policy, pretrain
-from bench.registry import METHODS, SUITES
+from bench.overrides import config_hash, trial_config
+from bench.pretrain import build_policy, pretrain
 from bench.results import trial_id
 from bench.rollout import Counters
 from bench.seeding import derive_seed, seed_everything
 from methods.base import EVAL_SAMPLER, TrialContext
-from suites.base import map_leaves, stacked_spec, state_from_tensors, state_to_tensors
+from suites.base import stacked_spec, state_from_tensors
 
 # the only columns that differ between identical runs
 TIMING_COLUMNS = ("wall_s", "eval_s", "pretrain_s", "finished_at")
@@ -58,48 +55,6 @@ class TrialSpec:
         return f"{self.suite}/{self.task}/{self.method}/seed{self.seed}"
 
 
-def split_overrides(overrides: dict[str, str], method: str) -> tuple[dict[str, str], dict[str, str]]:
-    """-> (method overrides, policy overrides) that apply to `method` (budget.* items: budget_overrides)."""
-    mine, pol = {}, {}
-    for k, v in overrides.items():
-        head, _, rest = k.partition(".")
-        if head == "budget" and rest:
-            continue
-        if head == "policy" and rest:
-            pol[rest] = v
-        elif rest and head == method:
-            mine[rest] = v
-        elif not rest:
-            mine[k] = v
-    return mine, pol
-
-
-def resolve_budget(suite, name: str, overrides: dict[str, str]) -> Budget:
-    """The named budget as the suite scales it, then the `--set budget.FIELD=VALUE` items."""
-    over = {k.partition(".")[2]: v for k, v in overrides.items() if k.startswith("budget.")}
-    return customize_budget(suite.budget(get_budget(name)), over)
-
-
-def resolve_config(method_cls, suite, budget: Budget, overrides: dict[str, str], strict: bool = False):
-    """defaults -> preset[suite family] -> preset[suite name] -> budget rollout size -> preset[init:*]
-    -> user overrides. Unprefixed overrides apply only to methods that have the field."""
-    cfg = method_cls.Config()
-    names = {f.name for f in fields(cfg)}
-    for key in (suite.family, suite.name):
-        cfg = apply_overrides(cfg, method_cls.presets.get(key, {}))
-    cfg = apply_overrides(cfg, {k: v for k, v in budget.rollout.items() if k in names})
-    user = {k: v for k, v in overrides.items() if strict or k in names}
-    prefix = f"{method_cls.name}."
-    init = apply_overrides(cfg, user, strict=strict, prefix=prefix).__dict__.get("init")
-    if init and f"init:{init}" in method_cls.presets:
-        cfg = apply_overrides(cfg, method_cls.presets[f"init:{init}"])
-    return apply_overrides(cfg, user, strict=strict, prefix=prefix)
-
-
-def policy_settings(suite, task: str, policy_overrides: dict[str, str]) -> PolicySettings:
-    return PolicySettings().with_overrides({**suite.policy_overrides(task), **policy_overrides})
-
-
 def versions() -> dict[str, str]:
     import importlib.metadata as md
 
@@ -110,34 +65,6 @@ def versions() -> dict[str, str]:
         except md.PackageNotFoundError:
             pass
     return out
-
-
-def resolve_device(name: str, local: bool = True) -> str:
-    """'auto' -> 'cuda' when torch sees a GPU, else 'cpu'. Anything else must be a cpu or cuda device
-    that torch can use here (UserError otherwise). local=False (a remote cluster's workers decide)
-    checks only the name and leaves 'auto' as it is."""
-    if name == "auto":
-        return name if not local else "cuda" if torch.cuda.is_available() else "cpu"
-    try:
-        dev = torch.device(name)
-    except (RuntimeError, ValueError):
-        raise UserError(f"unknown device {name!r}; accepted: auto, cpu, cuda, cuda:N") from None
-    if local and dev.type == "cuda" and not torch.cuda.is_available():
-        raise UserError(f"device {name!r} requested but torch sees no CUDA GPU here; use --device cpu or auto")
-    if dev.type not in ("cpu", "cuda"):
-        raise UserError(f"unsupported device {name!r}; accepted: auto, cpu, cuda, cuda:N")
-    return name
-
-
-def move_nets(method, device: str) -> None:
-    """Put every network of a method on `device`: policies move only their networks (see
-    DiffusionPolicy.to_device), critics and frozen copies move whole. Optimizers keep working:
-    .to() swaps parameter data in place."""
-    for v in vars(method).values():
-        if hasattr(v, "to_device"):
-            v.to_device(device)
-        elif isinstance(v, torch.nn.Module):
-            v.to(device)
 
 
 def run_trial(spec: TrialSpec, git_rev: str = "") -> dict[str, Any]:
@@ -155,24 +82,6 @@ def run_trial(spec: TrialSpec, git_rev: str = "") -> dict[str, Any]:
         err = f"{type(exc).__name__}: {exc}\n{traceback.format_exc()}"
         return {"spec": spec, "status": "failed", "records": [], "meta": meta, "error": err,
                 "wall_s": time.perf_counter() - t0}
-
-
-def trial_config(spec: TrialSpec):
-    suite = SUITES.get(spec.suite)()
-    method_cls = METHODS.get(spec.method)
-    budget = resolve_budget(suite, spec.budget, dict(spec.overrides))
-    m_over, p_over = split_overrides(dict(spec.overrides), spec.method)
-    cfg = resolve_config(method_cls, suite, budget, m_over)
-    if getattr(cfg, "init", "pretrained") == "scratch":
-        p_over = {**method_cls.scratch_policy, **p_over}
-    settings = policy_settings(suite, spec.task, p_over)
-    return suite, method_cls, budget, cfg, settings
-
-
-def config_hash(spec: TrialSpec) -> str:
-    suite, _, budget, cfg, settings = trial_config(spec)
-    return stable_hash({"method": asdict(cfg), "policy": settings.as_key(), "budget": asdict(budget),
-                        "spec": asdict(settings.chunk.apply(suite.spec(spec.task)))})
 
 
 def pretrain_args(spec: TrialSpec, device: str = "cpu") -> tuple:
@@ -330,50 +239,3 @@ def next_eval_after(env_steps: int, next_eval: int, eval_every: int) -> int:
     return next_eval
 
 
-def checkpoint_path(spec: TrialSpec, chash: str) -> Path | None:
-    if not spec.checkpoint_dir:
-        return None
-    key = stable_hash([spec.suite, spec.task, spec.method, spec.seed, spec.budget, chash], n=20)
-    return Path(spec.checkpoint_dir) / f"{key}.pt"
-
-
-def save_checkpoint(path: Path, method, ctx, records, next_eval, iteration, nfe_eval, wall_s, curve) -> None:
-    """Everything the trial loop needs to continue bit for bit from this evaluation point; atomic."""
-    state = {"method": method.state_dict(), "generator": ctx.generator.get_state(),
-             "counters": dict(vars(ctx.counters)), "records": records, "curve": curve, "next_eval": next_eval,
-             "iteration": iteration, "nfe_eval": nfe_eval, "wall_s": wall_s, "nfe": ctx.policy.nfe,
-             "rng": (torch.get_rng_state(), state_to_tensors(np.random.get_state()), random.getstate()),
-             "training": state_to_tensors(ctx.training_state())}
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    # numpy scalars -> Python numbers: torch.load(weights_only=True) reads tensors, containers, scalars
-    torch.save(map_leaves(state, lambda v: v.item() if isinstance(v, np.generic) else v), tmp)
-    os.replace(tmp, path)
-
-
-def load_checkpoint(path: Path, method, ctx) -> dict | None:
-    if not path.exists():
-        return None
-    try:
-        state = torch.load(path, weights_only=True, map_location="cpu")  # never unpickles objects
-    except Exception:  # a checkpoint torn by a crash (or tampered with) is ignored: the trial restarts
-        return None
-    method.load_state_dict(state["method"])
-    ctx.generator.set_state(state["generator"])
-    vars(ctx.counters).update(state["counters"])
-    ctx.policy.nfe = state["nfe"]
-    torch.set_rng_state(state["rng"][0]), np.random.set_state(state_from_tensors(state["rng"][1]))
-    random.setstate(state["rng"][2])
-    return state
-
-
-def validate_spec(spec: TrialSpec) -> None:
-    """Raise UserError for a spec that cannot run (checked when the grid is built)."""
-    suite = SUITES.get(spec.suite)()
-    suite.resolve_tasks(spec.task)
-    m_over, p_over = split_overrides(dict(spec.overrides), spec.method)
-    method_cls = METHODS.get(spec.method)
-    resolve_config(method_cls, suite, resolve_budget(suite, spec.budget, dict(spec.overrides)), m_over)
-    policy_settings(suite, spec.task, p_over)
-    if method_cls.needs_group_resets and not getattr(suite, "supports_group_resets", True):
-        raise UserError(f"method {spec.method!r} needs identical-state group resets, which suite {spec.suite!r} lacks")

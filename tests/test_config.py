@@ -16,10 +16,11 @@ import torch
 
 from bench.config import BUDGETS, Budget, apply_overrides, get_budget, parse_sets, stable_hash
 from bench.errors import UserError
+from bench.overrides import config_hash, resolve_config, split_overrides, trial_config
 from bench.pretrain import PolicySettings
 from bench.registry import METHODS, SUITES
 from bench.seeding import derive_seed, seed_everything
-from bench.trial import TrialSpec, config_hash, resolve_config, split_overrides, trial_config
+from bench.trial import TrialSpec
 
 # ---------------------------------------------------------------------------------------------
 # seeds

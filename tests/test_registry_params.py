@@ -13,8 +13,9 @@ import torch
 
 from bench.config import BUDGETS, Budget, get_budget, stable_hash
 from bench.errors import UserError
+from bench.overrides import config_hash, policy_settings
 from bench.registry import METHODS, SUITES
-from bench.trial import TIMING_COLUMNS, TrialSpec, build_method, config_hash, policy_settings, run_trial
+from bench.trial import TIMING_COLUMNS, TrialSpec, build_method, run_trial
 from suites.base import EnvSpec, Suite
 
 METHOD_NAMES = METHODS.names()

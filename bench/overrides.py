@@ -1,0 +1,89 @@
+"""A trial's effective settings from its spec: one reading of the `--set` items (`key`, `method.key`,
+`policy.key`, `budget.key`) for the CLI, the scheduler and the trial alike: the budget, the method
+config (defaults -> presets -> rollout size -> init preset -> user), the shared policy's settings, and
+the config hash that names the trial."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, fields
+from typing import TYPE_CHECKING
+
+from bench.config import Budget, apply_overrides, customize_budget, get_budget, stable_hash
+from bench.errors import UserError
+from bench.pretrain import PolicySettings
+from bench.registry import METHODS, SUITES
+
+if TYPE_CHECKING:
+    from bench.trial import TrialSpec
+
+
+def split_overrides(overrides: dict[str, str], method: str) -> tuple[dict[str, str], dict[str, str]]:
+    """-> (method overrides, policy overrides) that apply to `method` (budget.* items: budget_overrides)."""
+    mine, pol = {}, {}
+    for k, v in overrides.items():
+        head, _, rest = k.partition(".")
+        if head == "budget" and rest:
+            continue
+        if head == "policy" and rest:
+            pol[rest] = v
+        elif rest and head == method:
+            mine[rest] = v
+        elif not rest:
+            mine[k] = v
+    return mine, pol
+
+
+def resolve_budget(suite, name: str, overrides: dict[str, str]) -> Budget:
+    """The named budget as the suite scales it, then the `--set budget.FIELD=VALUE` items."""
+    over = {k.partition(".")[2]: v for k, v in overrides.items() if k.startswith("budget.")}
+    return customize_budget(suite.budget(get_budget(name)), over)
+
+
+def resolve_config(method_cls, suite, budget: Budget, overrides: dict[str, str], strict: bool = False):
+    """defaults -> preset[suite family] -> preset[suite name] -> budget rollout size -> preset[init:*]
+    -> user overrides. Unprefixed overrides apply only to methods that have the field."""
+    cfg = method_cls.Config()
+    names = {f.name for f in fields(cfg)}
+    for key in (suite.family, suite.name):
+        cfg = apply_overrides(cfg, method_cls.presets.get(key, {}))
+    cfg = apply_overrides(cfg, {k: v for k, v in budget.rollout.items() if k in names})
+    user = {k: v for k, v in overrides.items() if strict or k in names}
+    prefix = f"{method_cls.name}."
+    init = apply_overrides(cfg, user, strict=strict, prefix=prefix).__dict__.get("init")
+    if init and f"init:{init}" in method_cls.presets:
+        cfg = apply_overrides(cfg, method_cls.presets[f"init:{init}"])
+    return apply_overrides(cfg, user, strict=strict, prefix=prefix)
+
+
+def policy_settings(suite, task: str, policy_overrides: dict[str, str]) -> PolicySettings:
+    return PolicySettings().with_overrides({**suite.policy_overrides(task), **policy_overrides})
+
+
+def trial_config(spec: TrialSpec):
+    suite = SUITES.get(spec.suite)()
+    method_cls = METHODS.get(spec.method)
+    budget = resolve_budget(suite, spec.budget, dict(spec.overrides))
+    m_over, p_over = split_overrides(dict(spec.overrides), spec.method)
+    cfg = resolve_config(method_cls, suite, budget, m_over)
+    if getattr(cfg, "init", "pretrained") == "scratch":
+        p_over = {**method_cls.scratch_policy, **p_over}
+    settings = policy_settings(suite, spec.task, p_over)
+    return suite, method_cls, budget, cfg, settings
+
+
+def config_hash(spec: TrialSpec) -> str:
+    suite, _, budget, cfg, settings = trial_config(spec)
+    return stable_hash({"method": asdict(cfg), "policy": settings.as_key(), "budget": asdict(budget),
+                        "spec": asdict(settings.chunk.apply(suite.spec(spec.task)))})
+
+
+def validate_spec(spec: TrialSpec) -> None:
+    """Raise UserError for a spec that cannot run (checked when the grid is built)."""
+    suite = SUITES.get(spec.suite)()
+    suite.resolve_tasks(spec.task)
+    m_over, p_over = split_overrides(dict(spec.overrides), spec.method)
+    method_cls = METHODS.get(spec.method)
+    resolve_config(method_cls, suite, resolve_budget(suite, spec.budget, dict(spec.overrides)), m_over)
+    policy_settings(suite, spec.task, p_over)
+    if method_cls.needs_group_resets and not getattr(suite, "supports_group_resets", True):
+        raise UserError(f"method {spec.method!r} needs identical-state group resets, which suite {spec.suite!r} lacks")
