@@ -161,7 +161,8 @@ class ScriptedExpert:
 @register_suite("robosuite")
 class RobosuiteSuite(Suite):
     tasks = tuple(TASKS)
-    default_tasks = ("Lift", "PickPlaceCan", "Stack")
+    # where the shared pretrained policy leaves room (docs/pretrained-scores.md): Lift starts at 94-100%
+    default_tasks = ("PickPlaceCan", "Stack")
     family = "manipulation"
     eval_rule = ("one episode per fixed state id (Lift 100, Stack/PickPlaceCan 200 steps); "
                  "success = env._check_success() at any step")
