@@ -28,6 +28,8 @@ AXES = {"env_steps": "env steps", "wall_s": "wall-clock seconds after the first 
         "nfe": "NFE (training forward passes per sample)"}
 GRID_POINTS = 32
 TAU_POINTS = 101
+MIN_RANK_RUNS = 2  # fewer runs per task: no interval, no rank
+UNRANKED = "-"
 MIN_CLAIM_SEEDS = 5  # ALGORITHMS.md section 8: >= 5 seeds for a leaderboard claim
 
 
@@ -206,17 +208,19 @@ def analyze(df: pd.DataFrame, reps: int, seed: int) -> dict:
                    for m, v in per_task.groupby("method")} if len(per_task) else {}
         out["groups"].append({"group": grp, "aggregates": agg, "poi": poi, "taus": taus, "profiles": prof,
                               "efficiency": eff, "per_task": per_task, "task_curves": task_curves,
-                              "ranks": _ranks(agg), "compute": compute})
+                              "ranks": _ranks(agg, grp.seeds), "compute": compute})
     out["groups"].sort(key=lambda r: (r["group"].suite != ALL_SUITES, r["group"].suite, r["group"].budget))
     return out
 
 
-def _ranks(agg: dict) -> dict[str, str]:
-    """IQM ranks that only the CIs separate; '=k' marks a shared rank."""
-    names = sorted(agg)
+def _ranks(agg: dict, seeds: dict[str, list[int]]) -> dict[str, str]:
+    """IQM ranks that only the CIs separate; '=k' marks a shared rank. A method with a single run per
+    task has no interval (a bootstrap of one run is a point) and is not ranked ('-')."""
+    names = sorted(m for m in agg if len(seeds.get(m, ())) >= MIN_RANK_RUNS)
     ranks = stats.separated_ranks([agg[m]["iqm"][0] for m in names], [agg[m]["iqm"][1] for m in names],
                                   [agg[m]["iqm"][2] for m in names])
-    return {m: (f"={r}" if ranks.count(r) > 1 else str(r)) for m, r in zip(names, ranks)}
+    out = {m: (f"={r}" if ranks.count(r) > 1 else str(r)) for m, r in zip(names, ranks)}
+    return {m: out.get(m, UNRANKED) for m in sorted(agg)}
 
 
 def long_rows(result: dict) -> list[dict]:

@@ -45,7 +45,8 @@ def aggregate_table(r: dict) -> Table:
     g, agg, ranks = r["group"], r["aggregates"], r["ranks"]
     names = sorted(agg, key=lambda m: (-agg[m]["iqm"][0], m))
     comp = r["compute"]
-    rows = [[(ranks[m], int(ranks[m].lstrip("="))), m, str(len(g.tasks)), str(len(g.seeds[m])),
+    order = {m: int(ranks[m].lstrip("=")) if ranks[m] != analysis.UNRANKED else 10**6 for m in ranks}
+    rows = [[(ranks[m], order[m]), m, str(len(g.tasks)), str(len(g.seeds[m])),
              _ci(agg[m]["iqm"]), _ci(agg[m]["mean"]), _ci(agg[m]["median"]), _ci(agg[m]["optimality_gap"]),
              _num(comp[m]["env_steps"], 0), _num(comp[m]["grad_steps"], 0), _num(comp[m]["nfe"], 0),
              _num(comp[m]["wall_s"], 0)]
@@ -153,7 +154,8 @@ img{max-width:100%}figcaption{font-size:12px;color:#555}"""
 INTRO = ("Score: normalized score of each trial's final evaluation (not best-so-far), 0-100. Per (suite, budget), "
          "IQM, mean, median and optimality gap over a (runs x tasks) matrix per method, with 95% "
          "stratified-bootstrap CIs (runs resampled within each task). Ranks by IQM, only where the CIs "
-         "separate ('=k': CIs overlap). P(X > Y): Mann-Whitney U / (n m) averaged over tasks, ties count 1/2.")
+         "separate ('=k': CIs overlap; '-': one run per task, no interval, no rank). "
+         "P(X > Y): Mann-Whitney U / (n m) averaged over tasks, ties count 1/2.")
 
 
 def _sections(df: pd.DataFrame, result: dict, figs: dict[str, dict[str, tuple[bytes, bytes]]]) -> list[tuple]:
