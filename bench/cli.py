@@ -83,7 +83,8 @@ def _parser() -> argparse.ArgumentParser:
     ev.add_argument("--seed", default=None, help="noise seed (default: the trial's seed)")
     ev.add_argument("--protocol", default="bench", choices=["bench", "official"])
     ev.add_argument("--video", default=None, metavar="DIR",
-                    help="also render the first evaluation episodes offscreen to DIR as GIFs")
+                    help="also render the first evaluation episodes offscreen to DIR as MP4 "
+                         "(<results>/videos/ is linked by bench report)")
     ev.add_argument("--video-episodes", default="3", metavar="K")
     ev.add_argument("--json", action="store_true")
     return p
@@ -290,8 +291,8 @@ def cmd_eval(args) -> int:
         k = _positive_int(args.video_episodes, "--video-episodes")
         suite = SUITES.get(out["suite"])()
         ids = derive_seed(suite.name, out["task"], "eval") + np.arange(k)  # the first evaluation states
-        out["videos"] = [str(p) for p in record(load_policy(args.policy), suite, out["task"], ids,
-                                                Path(args.video), out["seed"])]
+        made = record(load_policy(args.policy), suite, out["task"], ids, Path(args.video), out["seed"])
+        out["videos"] = [{"path": str(p), "frames": n} for p, n in made]
     if args.json:
         print(json.dumps(out, indent=2))
         return 0
@@ -302,8 +303,8 @@ def cmd_eval(args) -> int:
         line += ("; identical to the trial's final evaluation" if out["reproduces_trial"] else
                  f"; the trial's final evaluation was {out['trial_final']['normalized_score']:.2f}")
     print(line)
-    for p in out.get("videos", []):
-        print(f"video: {p}")
+    for v in out.get("videos", []):
+        print(f"video: {v['path']} ({v['frames']} frames)")
     return 0
 
 

@@ -13,6 +13,7 @@ import base64
 import html
 import json
 import math
+import os
 import re
 from datetime import UTC, datetime
 from pathlib import Path
@@ -207,6 +208,8 @@ def render_md(sections: list[tuple], prov: list[tuple[str, str]], stamp: str) ->
         elif kind == "figs":
             md += [f"![{n}](figures/{n}.png) ([SVG](figures/{n}.svg))" for n, _ in item[1]] or ["_none_"]
             md += [""]
+        elif kind == "links":
+            md += [f"- [{n}]({href})" for n, href in item[1]] + [""]
     md += ["## Provenance", ""] + [f"- {k}: {v}" for k, v in prov]
     return "\n".join(md) + "\n"
 
@@ -220,6 +223,9 @@ def render_html(sections: list[tuple], prov: list[tuple[str, str]], stamp: str) 
             body.append(f"<{kind}>{html.escape(item[1])}</{kind}>")
         elif kind == "table":
             body.append(html_table(item[1], item[2]))
+        elif kind == "links":
+            body.append("<ul>" + "".join(f"<li><a href=\"{html.escape(h)}\">{html.escape(n)}</a></li>"
+                                         for n, h in item[1]) + "</ul>")
         elif kind == "figs":
             body.append("".join(f"<figure><img alt=\"{html.escape(n)}\" src=\"data:image/png;base64,"
                                 f"{base64.b64encode(p).decode()}\"><figcaption>{html.escape(n)}</figcaption></figure>"
@@ -284,6 +290,9 @@ def generate(results_dirs: Path | list[Path], out_dir: Path, reps: int = stats.D
         figs.append(named)
     write_numbers(out_dir, result, int(reps), int(seed))
     sections, prov = _sections(df, result, figs), provenance(df, int(reps), int(seed))
+    videos = [(v.name, os.path.relpath(v, out_dir)) for d in dirs for v in sorted((d / "videos").glob("*.mp4"))]
+    if videos:  # written by `bench eval --video <results>/videos`
+        sections += [("h2", "Videos"), ("links", videos)]
     stamp = datetime.now(UTC).isoformat(timespec="seconds")
     (out_dir / "leaderboard.md").write_text(render_md(sections, prov, stamp))
     (out_dir / "leaderboard.html").write_text(render_html(sections, prov, stamp))

@@ -1,6 +1,7 @@
 """`bench eval --video DIR`: the first few evaluation episodes of an exported policy, rendered
 offscreen with MuJoCo (`MUJOCO_GL=osmesa` unless set; EGL works where a GPU driver is present) and
-written as animated GIFs, one frame per executed action chunk (the policy's decision points)."""
+written as MP4 (H.264 through imageio-ffmpeg's bundled ffmpeg), one frame per executed action chunk
+(the policy's decision points). Written under <results>/videos/, `bench report` links them."""
 
 from __future__ import annotations
 
@@ -44,16 +45,27 @@ def camera(model, suite) -> tuple[int | str, bool]:
     return next((c for c in CAMERAS if c in names), 0 if model.ncam else -1), False
 
 
-def write_gif(frames: list[np.ndarray], path: Path, fps: float = 10.0) -> None:
-    from PIL import Image
-
-    images = [Image.fromarray(f) for f in frames]
-    images[0].save(path, save_all=True, append_images=images[1:], duration=int(1000 / fps), loop=0)
+FPS = 10
 
 
-def record(policy, suite, task: str, state_ids: np.ndarray, out_dir: Path, seed: int) -> list[Path]:
-    """One GIF per state id: the episode the harness would evaluate from it (ending at the first
-    success on success-scored suites)."""
+def write_mp4(frames: list[np.ndarray], path: Path, fps: float = FPS) -> None:
+    import imageio.v2 as imageio
+
+    with imageio.get_writer(path, fps=fps, codec="libx264", quality=8, macro_block_size=16) as w:
+        for f in frames:
+            w.append_data(f)
+
+
+def count_frames(path: Path) -> int:
+    import imageio.v2 as imageio
+
+    with imageio.get_reader(path) as r:
+        return sum(1 for _ in r)
+
+
+def record(policy, suite, task: str, state_ids: np.ndarray, out_dir: Path, seed: int) -> list[tuple[Path, int]]:
+    """One MP4 per state id: the episode the harness would evaluate from it (ending at the first
+    success on success-scored suites) -> [(path, frames written)]."""
     import mujoco
 
     from bench.evaluation import wrap_env
@@ -85,8 +97,9 @@ def record(policy, suite, task: str, state_ids: np.ndarray, out_dir: Path, seed:
                 if res.terminated[0] or res.truncated[0] or (end_on_success and res.success[0]):
                     break
                 obs = res.obs
-            paths.append(out_dir / f"{suite.name}_{task}_episode{k}.gif")
-            write_gif(frames, paths[-1])
+            path = out_dir / f"{suite.name}_{task}_episode{k}.mp4"
+            write_mp4(frames, path)
+            paths.append((path, len(frames)))
     finally:
         renderer.close()
         env.close()

@@ -140,25 +140,6 @@ def test_metaworld_official_and_bench_protocols_agree(tmp_path, capfd):
     assert main(["eval", "--policy", str(path), "--protocol", "official", "--episodes", "30"]) == 2
     assert "multiple of 50" in capfd.readouterr().err
 
-    # --video: offscreen frames (a fresh process: MuJoCo picks its GL backend when first imported)
-    import subprocess
-    import sys
-
-    from PIL import Image
-
-    out = subprocess.run([sys.executable, "-m", "bench.cli", "eval", "--policy", str(path), "--episodes", "10",
-                          "--video", str(tmp_path / "video"), "--video-episodes", "2"], capture_output=True, text=True,
-                         timeout=300)
-    assert out.returncode == 0, out.stderr
-    gifs = sorted((tmp_path / "video").glob("*.gif"))
-    assert [g.name for g in gifs] == ["metaworld_reach-v3_episode0.gif", "metaworld_reach-v3_episode1.gif"]
-    with Image.open(gifs[0]) as im:
-        frames = []
-        for i in range(im.n_frames):
-            im.seek(i)
-            frames.append(np.asarray(im.convert("RGB"), dtype=np.int16))
-    assert len(frames) > 1 and frames[0].shape == (240, 320, 3) and frames[0].std() > 10  # a scene, not a blank
-    assert np.abs(frames[-1] - frames[0]).mean() > 0.5  # the arm moved
 
     suite, task = SUITES.get("metaworld")(), "push-v3"
     rng, expert = np.random.default_rng(0), ENV_POLICY_MAP[task]()
@@ -174,3 +155,35 @@ def test_metaworld_official_and_bench_protocols_agree(tmp_path, capfd):
     demos, _ = get_demos(suite, task, 50)
     want = float(np.mean([d.success for d in demos]))
     assert abs(got - want) <= 3 * math.sqrt(want * (1 - want) * (1 / 50 + 1 / 50)) + 0.02, (got, want)
+
+
+VIDEO_CASES = {"gym": "hopper", "metaworld": "reach-v3", "robosuite": "Lift"}
+
+
+@pytest.mark.parametrize("suite_name", list(VIDEO_CASES))
+def test_video_of_an_exported_policy_on_each_real_suite(suite_name, tmp_path):
+    """`bench eval --video <results>/videos` writes one MP4 per episode with the frames it rendered (each a
+    scene, and the scene changes), and `bench report` links it. A fresh process: MuJoCo picks its GL
+    backend when first imported."""
+    import subprocess
+    import sys
+
+    import imageio.v2 as imageio
+
+    task = VIDEO_CASES[suite_name]
+    results = tmp_path / "r"
+    assert main(["run", "--suite", suite_name, "--tasks", task, "--methods", "gaussian_ppo", "--seeds", "1",
+                 "--budget", "smoke", "--scheduler", "serial", "--results", str(results)]) == 0
+    path = results / json.loads(_final_rows(results).iloc[0].meta)["policy_file"]
+    out = subprocess.run([sys.executable, "-m", "bench.cli", "eval", "--policy", str(path), "--episodes", "2",
+                          "--video", str(results / "videos"), "--video-episodes", "1", "--json"],
+                         capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stderr
+    (video,) = json.loads(out.stdout)["videos"]
+    assert Path(video["path"]).name == f"{suite_name}_{task}_episode0.mp4" and video["frames"] > 1
+    with imageio.get_reader(video["path"]) as reader:
+        frames = [np.asarray(f, dtype=np.int16) for f in reader]
+    assert len(frames) == video["frames"] and frames[0].shape == (240, 320, 3)
+    assert frames[0].std() > 10 and np.abs(frames[-1] - frames[0]).mean() > 0.5  # a scene, and it moves
+    assert main(["report", "--results", str(results), "--out", str(tmp_path / "rep"), "--reps", "20"]) == 0
+    assert f"videos/{suite_name}_{task}_episode0.mp4" in (tmp_path / "rep" / "leaderboard.html").read_text()
