@@ -18,6 +18,7 @@ from typing import Any
 import pandas as pd
 
 from bench.errors import UserError
+from bench.results import merge_trials, write_atomic
 
 CURVES_FILE = "curves.parquet"
 LOGGERS = ("tensorboard", "wandb", "csv")
@@ -38,7 +39,7 @@ def parse_loggers(items: list[str]) -> tuple[str, ...]:
 
 
 def curve_row(iteration: int, counters, wall_s: float, nfe: int, metrics: dict[str, float]) -> dict[str, Any]:
-    """One iteration's row (metric names prefixed with nothing; the fixed columns come first)."""
+    """One iteration's row: the fixed columns first, then the method's metrics under their own names."""
     return {"iteration": iteration, "env_steps": counters.env_steps, "wall_s": wall_s,
             "grad_steps": counters.grad_steps, "nfe": nfe, "episodes_seen": counters.episodes,
             **{k: float(v) for k, v in sorted(metrics.items())}}
@@ -62,22 +63,12 @@ def load_curves(results_dir: Path) -> pd.DataFrame:
 
 def merge_curves(table: pd.DataFrame, new: pd.DataFrame) -> pd.DataFrame:
     """Replace any earlier rows of the new trials; canonical order (trial, iteration)."""
-    keep = table[~table["trial_id"].isin(set(new["trial_id"]))]
-    parts = [p for p in (keep, new) if len(p)]
-    out = pd.concat(parts, ignore_index=True) if parts else new
-    return out.sort_values(["trial_id", "iteration"], kind="stable").reset_index(drop=True)
+    return merge_trials(table, new, "iteration")
 
 
 def write_curves(results_dir: Path, table: pd.DataFrame) -> None:
     """Atomic, like the results table."""
-    path = Path(results_dir) / CURVES_FILE
-    tmp = path.with_name(f".{CURVES_FILE}.{os.getpid()}.tmp")
-    try:
-        table.to_parquet(tmp, index=False)
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
+    write_atomic(Path(results_dir) / CURVES_FILE, table)
 
 
 def run_name(trial_id: str) -> str:

@@ -46,29 +46,37 @@ class Evaluator:
         self.env.close()
 
 
-def evaluate_policy(path, suite_name: str | None = None, task: str | None = None, episodes: int | None = None,
-                    seed: int | None = None) -> dict:
-    """`bench eval --protocol bench`: an exported policy under this harness's protocol. With the
-    defaults (the trial's suite, task, evaluation episodes and seed) it reproduces the trial's final
-    evaluation exactly: the same states and the same noise. -> scores and the trial's own, for comparison."""
-    from bench.config import get_budget
+def _target(path, suite_name: str | None, task: str | None, seed: int | None) -> tuple:
+    """An exported policy and what to evaluate it on: its own suite, task and seed unless given, checked
+    (task known, simulator installed, matching observation and action sizes) -> (policy, suite, task, seed)."""
     from bench.errors import UserError
     from bench.export import load_policy
     from bench.registry import SUITES
 
     policy = load_policy(path)
     prov = policy.provenance
-    final = prov.get("final_evaluation", {})
     suite = SUITES.get(suite_name or prov["suite"])()
     task = task or prov["task"]
     suite.resolve_tasks(task)
     suite.check_available()
-    own = suite.spec(task)
-    if (own.obs_dim, own.act_dim) != (policy.raw_spec.obs_dim, policy.raw_spec.act_dim):
-        raise UserError(f"the policy in {path} acts on {policy.raw_spec.obs_dim}-d observations and "
-                        f"{policy.raw_spec.act_dim}-d actions; {suite.name}/{task} has {own.obs_dim} and {own.act_dim}")
+    own, raw = suite.spec(task), policy.raw_spec
+    if (own.obs_dim, own.act_dim) != (raw.obs_dim, raw.act_dim):
+        raise UserError(f"the policy in {path} acts on {raw.obs_dim}-d observations and {raw.act_dim}-d actions; "
+                        f"{suite.name}/{task} has {own.obs_dim} and {own.act_dim}")
+    return policy, suite, task, (prov.get("seed", 0) if seed is None else seed)
+
+
+def evaluate_policy(path, suite_name: str | None = None, task: str | None = None, episodes: int | None = None,
+                    seed: int | None = None) -> dict:
+    """`bench eval --protocol bench`: an exported policy under this harness's protocol. With the
+    defaults (the trial's suite, task, evaluation episodes and seed) it reproduces the trial's final
+    evaluation exactly: the same states and the same noise. -> scores and the trial's own, for comparison."""
+    from bench.config import get_budget
+
+    policy, suite, task, seed = _target(path, suite_name, task, seed)
+    prov = policy.provenance
+    final = prov.get("final_evaluation", {})
     episodes = episodes or int(final.get("eval_episodes") or suite.budget(get_budget("quick")).eval_episodes)
-    seed = prov.get("seed", 0) if seed is None else seed
     ev = Evaluator(suite, task, policy.raw_spec, episodes, seed)
     policy.generator = ev.generator
     try:
@@ -104,15 +112,7 @@ class PolicyAgent:
 def official_evaluate_policy(path, suite_name: str | None = None, task: str | None = None,
                              episodes: int | None = None, seed: int | None = None) -> dict:
     """`bench eval --protocol official`: the policy under the suite's own evaluator."""
-    from bench.export import load_policy
-    from bench.registry import SUITES
-
-    policy = load_policy(path)
-    prov = policy.provenance
-    suite = SUITES.get(suite_name or prov["suite"])()
-    task = task or prov["task"]
-    suite.resolve_tasks(task)
-    seed = prov.get("seed", 0) if seed is None else seed
+    policy, suite, task, seed = _target(path, suite_name, task, seed)
     policy.seed(derive_seed(suite.name, task, seed, "official-eval-noise"))
     episodes = episodes or 50
     out = suite.official_evaluation(task, PolicyAgent(policy), episodes, seed)

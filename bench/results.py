@@ -96,18 +96,25 @@ def completed_ids(df: pd.DataFrame) -> set[str]:
     return set(df.loc[df["status"] == "ok", "trial_id"])
 
 
-def merge(df: pd.DataFrame, new: pd.DataFrame) -> pd.DataFrame:
-    """Replace any earlier rows of the new trials (e.g. a failed attempt), keep a canonical order."""
+def merge_trials(df: pd.DataFrame, new: pd.DataFrame, order: str) -> pd.DataFrame:
+    """Replace any earlier rows of the new trials (e.g. a failed attempt); canonical order (trial_id, order)."""
     keep = df[~df["trial_id"].isin(set(new["trial_id"]))]
     parts = [p for p in (keep, new) if len(p)]
     out = pd.concat(parts, ignore_index=True) if parts else new
-    return out.sort_values(["trial_id", "eval_index"], kind="stable").reset_index(drop=True)
+    return out.sort_values(["trial_id", order], kind="stable").reset_index(drop=True)
+
+
+def merge(df: pd.DataFrame, new: pd.DataFrame) -> pd.DataFrame:
+    return merge_trials(df, new, "eval_index")
 
 
 def write(results_dir: Path, df: pd.DataFrame) -> None:
-    """Atomic: write a temporary file beside the table, fsync, rename over it."""
-    path = Path(results_dir) / RESULTS_FILE
-    tmp = path.with_name(f".{RESULTS_FILE}.{os.getpid()}.tmp")
+    write_atomic(Path(results_dir) / RESULTS_FILE, df)
+
+
+def write_atomic(path: Path, df: pd.DataFrame) -> None:
+    """Write a temporary file beside `path`, fsync, rename over it: a reader sees the old or the new table."""
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     try:
         df.to_parquet(tmp, index=False)
         with open(tmp, "rb") as fh:
