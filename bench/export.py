@@ -24,15 +24,15 @@ import torch
 
 from bench.data import Normalizer
 from bench.errors import UserError
-from bench.policies.diffusion import DiffusionConfig, SamplerConfig
-from bench.policies.gaussian import GaussianConfig
+from bench.policies.diffusion import SamplerConfig
 
 FORMAT = 1
 
 
 @dataclass
 class EvalParts:
-    """How a method's policy acts in evaluation: the diffusion sampler (None for Gaussian policies) and,
+    """How a method's policy acts in evaluation: the diffusion sampler (None for Gaussian and flow policies,
+    which act through their own `sample`) and,
     for DPPO, the frozen pretrained network that runs the first n_frozen denoising steps."""
 
     sampler: SamplerConfig | None
@@ -136,14 +136,14 @@ class LoadedPolicy:
     observations in, normalized chunks out. Randomness comes from `generator` (reseed with `seed`)."""
 
     def __init__(self, blob: dict[str, Any]):
-        from bench.pretrain import PolicySettings, build_policy
+        from bench.pretrain import FAMILIES, PolicySettings, build_policy
         from suites.base import EnvSpec
 
         self.blob, self.family = blob, blob["family"]
         self.provenance = dict(blob["provenance"])
         raw = {k: tuple(v) if isinstance(v, list) else v for k, v in blob["raw_spec"].items()}
         self.raw_spec = EnvSpec(**raw)
-        cfg = _typed(DiffusionConfig if self.family == "diffusion" else GaussianConfig, blob["config"])
+        cfg = _typed(FAMILIES[self.family][0], blob["config"])
         settings = PolicySettings(**{self.family: cfg})
         obs_dim, act_dim, horizon, act_steps = blob["dims"]
         dims = SimpleNamespace(obs_dim=obs_dim, act_dim=act_dim, horizon_steps=horizon, act_steps=act_steps)

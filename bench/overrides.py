@@ -72,8 +72,8 @@ def trial_config(spec: TrialSpec):
 
 
 def config_hash(spec: TrialSpec) -> str:
-    suite, _, budget, cfg, settings = trial_config(spec)
-    return stable_hash({"method": asdict(cfg), "policy": settings.as_key(), "budget": asdict(budget),
+    suite, method_cls, budget, cfg, settings = trial_config(spec)
+    return stable_hash({"method": asdict(cfg), "policy": settings.as_key(method_cls.policy), "budget": asdict(budget),
                         "spec": asdict(settings.chunk.apply(suite.spec(spec.task)))})
 
 

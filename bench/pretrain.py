@@ -20,6 +20,7 @@ import torch
 from bench.config import apply_overrides, stable_hash
 from bench.data import Normalizer, cache_dir, chunk_dataset, demo_quality, load_episodes, load_or_build, save_episodes
 from bench.policies.diffusion import DiffusionConfig, DiffusionPolicy
+from bench.policies.flow import FlowConfig, FlowPolicy
 from bench.policies.gaussian import GaussianConfig, GaussianPolicy
 from bench.progress import Ticker, note
 from bench.seeding import derive_seed
@@ -63,17 +64,24 @@ class PolicySettings:
     gaussian: GaussianConfig = GaussianConfig()
     pretrain: PretrainConfig = PretrainConfig()
     chunk: ChunkConfig = ChunkConfig()
+    flow: FlowConfig = FlowConfig()
 
     # settings added after results were first published: left out of hashes (and metadata) while at
     # their defaults, so existing cache keys, config hashes and reference tables stay valid
     LATER_DEFAULTS: ClassVar[dict[tuple[str, str], Any]] = {("diffusion", "precision"): "fp32"}
+    # parts added with a family that only that family reads: in the key of its own family's policies only
+    FAMILY_PARTS: ClassVar[dict[str, str]] = {"flow": "flow"}
 
-    def as_key(self) -> dict[str, Any]:
-        """asdict() for hashing and metadata: later-added settings appear only when not at their default."""
+    def as_key(self, family: str | None = None) -> dict[str, Any]:
+        """asdict() for hashing and metadata: later-added settings appear only when not at their default,
+        and a family's own part (`flow`) only for that family."""
         d = asdict(self)
         for (part, name), default in self.LATER_DEFAULTS.items():
             if d[part][name] == default:
                 del d[part][name]
+        for part, owner in self.FAMILY_PARTS.items():
+            if family != owner:
+                del d[part]
         return d
 
     def with_overrides(self, overrides: dict[str, Any]) -> PolicySettings:
@@ -91,11 +99,15 @@ class PolicySettings:
         return PolicySettings(**parts)
 
 
+# policy family -> (its config class, its policy class); PolicySettings has one field per family
+FAMILIES: dict[str, tuple[type, type]] = {"diffusion": (DiffusionConfig, DiffusionPolicy),
+                                          "gaussian": (GaussianConfig, GaussianPolicy),
+                                          "flow": (FlowConfig, FlowPolicy)}
+
+
 def build_policy(family: str, settings: PolicySettings, spec) -> torch.nn.Module:
     dims = (spec.obs_dim, spec.act_dim, spec.horizon_steps, spec.act_steps)
-    if family == "diffusion":
-        return DiffusionPolicy(settings.diffusion, *dims)
-    return GaussianPolicy(settings.gaussian, *dims)
+    return FAMILIES[family][1](getattr(settings, family), *dims)
 
 
 def demo_entry(suite, task: str, n_episodes: int) -> tuple[dict, str, Path]:
@@ -111,7 +123,7 @@ def pretrained_entry(suite, task: str, spec, family: str, settings: PolicySettin
     """-> (cache key, cache path) of the pretrained policy `pretrain` returns for these arguments;
     builds nothing (`bench run --dry-run` tells cached entries from ones to build)."""
     key_obj = {"suite": suite.name, "task": task, "demos": demo_entry(suite, task, n_demos)[1], "family": family,
-               "steps": steps, "seed": seed, "spec": asdict(spec), "settings": settings.as_key()}
+               "steps": steps, "seed": seed, "spec": asdict(spec), "settings": settings.as_key(family)}
     if device != "cpu":
         key_obj["device"] = torch.device(device).type
     key = stable_hash(key_obj)

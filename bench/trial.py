@@ -219,7 +219,7 @@ def _run(spec: TrialSpec, t0: float):
                                        "eval_sampler": method.eval_sampler, "final_evaluation": final})
     for r in records:  # a resumed trial's build time is its first process's
         r["pretrain_s"] = records[0]["pretrain_s"]
-    meta = {"config_hash": chash, "config": asdict(cfg), "policy_settings": settings.as_key(),
+    meta = {"config_hash": chash, "config": asdict(cfg), "policy_settings": settings.as_key(method.policy),
             "pretrain": pre_info, "eval_rule": suite.eval_rule, "budget_spec": asdict(budget),
             "resume_exact": resume_exact, **files}
     return records, meta, (None if saved is None else saved["counters"]["env_steps"]), curve

@@ -142,7 +142,7 @@ class ToySuite(Suite):
                 "action_noise": 0.1 if task == "bandit" else 0.45}
 
     def policy_overrides(self, task):
-        return {"denoiser_dims": (256, 256, 256), "actor_dims": (256, 256, 256)}
+        return {"denoiser_dims": (256, 256, 256), "actor_dims": (256, 256, 256), "flow_dims": (256, 256, 256)}
 
     def demos(self, task, n_episodes, seed):
         rng = np.random.default_rng(seed)

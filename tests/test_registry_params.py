@@ -14,6 +14,7 @@ import torch
 from bench.config import BUDGETS, Budget, get_budget, stable_hash
 from bench.errors import UserError
 from bench.overrides import config_hash, policy_settings
+from bench.pretrain import FAMILIES
 from bench.registry import METHODS, SUITES
 from bench.trial import TIMING_COLUMNS, TrialSpec, build_method, run_trial
 from suites.base import EnvSpec, Suite
@@ -149,7 +150,7 @@ def test_checkpoint_roundtrip(method, task):
 def test_method_declares_contract(method):
     cls = METHODS.get(method)
     assert cls.name == method
-    assert cls.policy in ("diffusion", "gaussian")
+    assert cls.policy in FAMILIES
     cfg = cls.Config()
     names = {f.name for f in fields(cfg)}
     assert cls.n_envs(cfg) >= 1

@@ -1,0 +1,124 @@
+"""FPO (McAllister et al. 2025): PPO for a flow policy, with the likelihood ratio replaced by the
+exponentiated difference of conditional-flow-matching losses.
+
+For every executed chunk a (sampled by the policy's ODE from x_0 ~ N(0, I)), N_mc draws
+(t_j, eps_j) ~ U[0, 1) x N(0, I) are stored at rollout with their losses under the rollout parameters,
+    l_j(theta) = mean over executed chunk elements of ||v_theta(t_j a + (1 - t_j) eps_j, t_j, s) - (a - eps_j)||^2,
+and the update uses the same draws in every epoch:
+    ratio_mode "averaged" (FPO):   r = exp(mean_j l_j(theta_old) - mean_j l_j(theta)), one ratio per env step;
+    ratio_mode "per_sample" (FPO++): r_j = exp(l_j(theta_old) - l_j(theta)), every draw its own clipped term.
+PPO's clip, a critic with GAE, no entropy term; evaluation runs the same ODE, noise free.
+Readings and deviations: README, "FPO".
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+import torch
+
+from bench.advantage import RunningReturnStd
+from bench.policies.nets import Critic
+from bench.ppo import clipped_policy_loss, gae_targets, mean_stats, minibatches, normalize, optimizer_step
+from bench.registry import register_method
+from methods.base import Method
+
+
+@dataclass(frozen=True)
+class FPOConfig:
+    # No FPO reference config exists for these suites; rollout and critic follow the harness's on-policy
+    # methods, the estimator and clip follow the FPO paper's code (README, "FPO").
+    n_envs: int = 40
+    n_steps: int = 500
+    update_epochs: int = 10
+    batch_size: int = 50_000
+    actor_lr: float = 1e-4
+    critic_lr: float = 1e-3
+    gamma: float = 0.99
+    gae_lambda: float = 0.95
+    clip: float = 0.05  # FPO's playground
+    n_mc: int = 8  # (t, eps) draws per action
+    ratio_mode: Literal["averaged", "per_sample"] = "averaged"
+    cfm_scope: Literal["executed", "chunk"] = "executed"  # which chunk steps the CFM loss covers
+    action_perturb_std: float = 0.0  # Gaussian noise on the executed chunk (FPO++ locomotion: 0.02)
+    vf_coef: float = 0.5
+    max_grad_norm: float | None = 1.0  # over the actor's parameters
+    reward_scaling: bool = True
+    critic_warmup_iters: int = 0
+    critic_dims: tuple[int, ...] = (256, 256, 256)
+
+
+def fpo_ratio(loss_new: torch.Tensor, loss_old: torch.Tensor, mode: str) -> torch.Tensor:
+    """CFM losses (B, N) under the new and the rollout parameters -> log-ratios: (B,) averaged over the
+    draws before the difference, or (B, N) per draw."""
+    if mode == "averaged":
+        return loss_old.mean(1) - loss_new.mean(1)
+    return loss_old - loss_new
+
+
+@register_method("fpo")
+class FPO(Method):
+    Config = FPOConfig
+    policy = "flow"
+    eval_sampler = "flow-ode"
+    transient = (*Method.transient, "actor_params")
+    presets = {"manipulation": {"gamma": 0.999, "n_envs": 50, "critic_warmup_iters": 2}}
+
+    def __init__(self, cfg: FPOConfig, ctx):
+        super().__init__(cfg, ctx)
+        self.actor = ctx.policy
+        self.critic = Critic(ctx.spec.obs_dim, cfg.critic_dims)
+        self.actor_params = list(self.actor.net.parameters())
+        self.actor_opt = torch.optim.Adam(self.actor_params, lr=cfg.actor_lr)
+        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.critic_lr)
+        self.collector = ctx.step_collector()
+        self.scaler = RunningReturnStd(cfg.n_envs) if cfg.reward_scaling else None
+        self.iteration = 0
+
+    def cfm(self, obs, actions, t, eps) -> torch.Tensor:
+        return self.actor.cfm_losses(obs, actions, t, eps, executed_only=self.cfg.cfm_scope == "executed")
+
+    @torch.no_grad()
+    def _rollout_step(self, obs):
+        cfg, gen = self.cfg, self.ctx.generator
+        actions, _ = self.actor.sample(obs, gen)
+        if cfg.action_perturb_std > 0:  # the perturbed chunk is what runs and what the losses score
+            actions = (actions + cfg.action_perturb_std * torch.randn(actions.shape, generator=gen)).clamp(-1, 1)
+        B = obs.shape[0]
+        t = torch.rand(B, cfg.n_mc, generator=gen)
+        eps = torch.randn(B, cfg.n_mc, *self.actor.shape, generator=gen)
+        return actions, {"actions": actions, "t": t, "eps": eps, "cfm_old": self.cfm(obs, actions, t, eps)}
+
+    def train_iteration(self):
+        cfg = self.cfg
+        batch = self.collector.collect(self._rollout_step, cfg.n_steps)
+        adv, ret, _ = gae_targets(batch, self.critic, cfg.gamma, cfg.gae_lambda, self.scaler)
+        ex = {k: v.flatten(0, 1) for k, v in batch.extras.items()}
+        obs, adv, ret = batch.obs.flatten(0, 1), adv.flatten(), ret.flatten()
+        warmup = self.iteration < cfg.critic_warmup_iters
+        self.iteration += 1
+
+        stats = []
+        for i in minibatches(len(obs), cfg.batch_size, cfg.update_epochs, self.ctx.generator):
+            v_loss = 0.5 * ((self.critic(obs[i]) - ret[i]) ** 2).mean()
+            if warmup:
+                loss, st = cfg.vf_coef * v_loss, {"pg_loss": 0.0, "approx_kl": 0.0, "clipfrac": 0.0}
+            else:
+                new = self.cfm(obs[i], ex["actions"][i], ex["t"][i], ex["eps"][i])
+                log_ratio = fpo_ratio(new, ex["cfm_old"][i], cfg.ratio_mode)
+                a = normalize(adv[i])
+                a = a if log_ratio.dim() == 1 else a[:, None].expand_as(log_ratio)
+                pg, kl, clipfrac = clipped_policy_loss(log_ratio, torch.zeros_like(log_ratio), a, cfg.clip)
+                loss = pg + cfg.vf_coef * v_loss
+                st = {"pg_loss": pg.item(), "approx_kl": kl.item(), "clipfrac": clipfrac.item(),
+                      "abs_log_ratio": log_ratio.abs().mean().item(), "cfm_loss": new.mean().item()}
+            opts = [self.critic_opt] if warmup else [self.actor_opt, self.critic_opt]
+            optimizer_step(loss, opts, self.ctx.counters, self.actor_params, cfg.max_grad_norm)
+            stats.append({**st, "v_loss": v_loss.item()})
+        out = mean_stats(stats)
+        if batch.episode_returns:
+            out.update(train_return=float(np.mean(batch.episode_returns)),
+                       train_success=float(np.mean(batch.episode_successes)))
+        return out
