@@ -30,7 +30,7 @@ GRID_POINTS = 32
 TAU_POINTS = 101
 MIN_RANK_RUNS = 2  # fewer runs per task: no interval, no rank
 UNRANKED = "-"
-MIN_CLAIM_SEEDS = 5  # ALGORITHMS.md section 8: >= 5 seeds for a leaderboard claim
+MIN_CLAIM_SEEDS = 5  # fewer seeds per task: the report flags the claim (rliable's practice: >= 5 runs)
 
 
 @dataclass

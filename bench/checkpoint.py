@@ -12,7 +12,7 @@ import numpy as np
 import torch
 
 from bench.config import stable_hash
-from suites.base import map_leaves, state_from_tensors, state_to_tensors
+from bench.suite import map_leaves, state_from_tensors, state_to_tensors
 
 if TYPE_CHECKING:
     from bench.trial import TrialSpec

@@ -25,7 +25,7 @@ class Budget:
     demo_episodes: int
     pretrain_steps: int  # cap on behaviour-cloning gradient steps (early stopping on held-out loss)
     seeds: int  # default number of seeds
-    # Rollout size applied to every method alike (fields a method config does not have are skipped).
+    # Rollout size applied to every method alike: each method takes the fields it declares (Method.rollout_fields).
     rollout: dict[str, int] = field(default_factory=dict)
 
 

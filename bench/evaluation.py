@@ -13,7 +13,7 @@ import torch
 from bench.data import Normalizer
 from bench.rollout import evaluate
 from bench.seeding import derive_seed
-from suites.base import ObsHistory
+from bench.suite import ObsHistory
 
 
 def wrap_env(env, raw_spec):

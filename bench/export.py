@@ -137,7 +137,7 @@ class LoadedPolicy:
 
     def __init__(self, blob: dict[str, Any]):
         from bench.pretrain import FAMILIES, PolicySettings, build_policy
-        from suites.base import EnvSpec
+        from bench.suite import EnvSpec
 
         self.blob, self.family = blob, blob["family"]
         self.provenance = dict(blob["provenance"])

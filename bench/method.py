@@ -3,11 +3,11 @@
     @register_method("my_method")
     class MyMethod(Method):
         Config = MyConfig           # dataclass of hyperparameters, reference defaults documented
-        policy = "diffusion"        # which pretrained family it fine-tunes: diffusion | gaussian
+        policy = "diffusion"        # which pretrained family it fine-tunes: diffusion | gaussian | flow
         presets = {"locomotion": {...}, "manipulation": {...}}   # per suite family or suite name
         def __init__(self, cfg, ctx): ...
         def train_iteration(self) -> dict[str, float]: ...       # collect + update, scalar metrics
-        def act(self, obs, deterministic=True): ...              # normalized obs -> normalized chunks
+        def act(self, obs, deterministic=True, generator=None)   # normalized obs -> normalized chunks (inherited)
 
 Everything else (budgets, seeding, evaluation, results) belongs to the harness.
 """
@@ -15,6 +15,7 @@ Everything else (budgets, seeding, evaluation, results) belongs to the harness.
 from __future__ import annotations
 
 import copy
+from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
@@ -27,7 +28,7 @@ from bench.export import EvalParts, act_with
 from bench.policies.diffusion import SamplerConfig
 from bench.rollout import Counters, StepCollector
 from bench.seeding import derive_seed
-from suites.base import ChunkVecEnv, EnvSpec
+from bench.suite import ChunkVecEnv, EnvSpec
 
 EVAL_SAMPLER = SamplerConfig("ddpm")
 
@@ -96,7 +97,7 @@ class TrialContext:
         return np.repeat(base, group_size)
 
 
-class Method:
+class Method(ABC):
     name: ClassVar[str]
     Config: ClassVar[type]
     policy: ClassVar[str] = "diffusion"
@@ -110,6 +111,9 @@ class Method:
     # context on resume (samplers, collectors, parameter lists); every other attribute is checkpointed,
     # and a test fails on one that is neither (see state_dict)
     transient: ClassVar[tuple[str, ...]] = ("sampler", "collector")
+    # the config fields a budget's rollout size sets (Budget.rollout, Suite.budget_overrides): declared, not
+    # matched by name; n_envs is also what the harness builds the training env with (n_envs(cfg))
+    rollout_fields: ClassVar[tuple[str, ...]] = ("n_envs", "n_steps", "batch_size", "update_epochs")
 
     def __init__(self, cfg: Any, ctx: TrialContext):
         self.cfg, self.ctx = cfg, ctx
@@ -124,17 +128,23 @@ class Method:
         rollouts). Used to plan budgets (`bench run --dry-run`, `bench list`)."""
         return cls.n_envs(cfg) * cfg.n_steps * spec.act_steps
 
+    @abstractmethod
     def train_iteration(self) -> dict[str, float]:
-        raise NotImplementedError
+        """One iteration: collect (through the context's collectors, which count env steps against the
+        budget) and update; -> scalar metrics (finite floats), recorded per iteration in curves.parquet."""
 
-    def act(self, obs: torch.Tensor, deterministic: bool = True) -> torch.Tensor:
+    def act(self, obs: torch.Tensor, deterministic: bool = True,
+            generator: torch.Generator | None = None) -> torch.Tensor:
         """Evaluation actions (normalized chunks). The harness's protocol: diffusion policies sample
         with DDPM over all K steps (natural std floored at 1e-3, no noise at the last step),
-        Gaussian policies act with their mean. A method that fine-tunes another sampler returns it
+        Gaussian policies act with their mean, flow policies with their noise-free Euler ODE from a random
+        start. Noise comes from `generator` (the harness's evaluator passes its common-random-number
+        generator; default: the trial's). A method that fine-tunes another sampler returns it
         from `eval_sampler_config` (MixGRPO's and Neighbor GRPO's ODE; the README says so) and
         returns more from `eval_parts` when evaluation needs it (DPPO's frozen early steps). Exported
         policies act through the same `bench.export.act_with`, so they reproduce these actions."""
-        return act_with(self.ctx.policy, self.eval_parts(), obs, self.ctx.generator, deterministic)
+        gen = generator if generator is not None else self.ctx.generator
+        return act_with(self.ctx.policy, self.eval_parts(), obs, gen, deterministic)
 
     def eval_parts(self) -> EvalParts:
         """What `act` evaluates with (and what an exported policy keeps): the diffusion sampler, plus
@@ -176,6 +186,7 @@ class GroupMethod(Method):
     group_size, and it needs suites with identical-state resets."""
 
     needs_group_resets: ClassVar[bool] = True
+    rollout_fields: ClassVar[tuple[str, ...]] = ("n_groups", "group_size", "batch_size", "update_epochs")
 
     @staticmethod
     def n_envs(cfg: Any) -> int:

@@ -46,7 +46,7 @@ def resolve_config(method_cls, suite, budget: Budget, overrides: dict[str, str],
     names = {f.name for f in fields(cfg)}
     for key in (suite.family, suite.name):
         cfg = apply_overrides(cfg, method_cls.presets.get(key, {}))
-    cfg = apply_overrides(cfg, {k: v for k, v in budget.rollout.items() if k in names})
+    cfg = apply_overrides(cfg, {k: v for k, v in budget.rollout.items() if k in method_cls.rollout_fields})
     user = {k: v for k, v in overrides.items() if strict or k in names}
     prefix = f"{method_cls.name}."
     init = apply_overrides(cfg, user, strict=strict, prefix=prefix).__dict__.get("init")

@@ -69,8 +69,8 @@ def dppo_reference_iteration(log=print, device: str = "cpu") -> dict[str, Any]:
             f"sampling {s['sample']:.1f} s, value pass {s['value']:.1f} s, update {s['update']:.1f} s; "
             f"NFE/env step {r['nfe_per_env_step']:.1f}")
         out[precision] = r
-    log("  (the reference's own code, driven outside this repository on this machine, 1 thread: 73.2 s per "
-        "iteration = env 6.8, sampling 13.0, old-logprob/value 5.2, update 48.0)")
+    log("  (the reference implementation's own timing at this config is not measured here; docs/performance.md "
+        "has dated side-by-side runs)")
     return out
 
 

@@ -40,7 +40,7 @@ class Registry:
         self._loaded = True
         pkg = importlib.import_module(self._package)
         for info in pkgutil.iter_modules(pkg.__path__):
-            if not info.name.startswith("_") and info.name != "base":
+            if not info.name.startswith("_"):
                 importlib.import_module(f"{self._package}.{info.name}")
         # Plug-in modules named in $DIFFRL_BENCH_PLUGINS (comma-separated) register without packaging;
         # Ray workers inherit the variable, so they see the same registry as the driver.

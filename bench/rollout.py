@@ -12,8 +12,8 @@ import numpy as np
 import torch
 
 from bench.data import Normalizer
+from bench.suite import ChunkVecEnv
 from bench.timing import phase
-from suites.base import ChunkVecEnv
 
 # policy_fn(obs (N, obs_dim) normalized) -> (action chunks (N, Ta, Da) normalized, extras {name: (N, ...)})
 PolicyFn = Callable[[torch.Tensor], tuple[torch.Tensor, dict[str, torch.Tensor]]]

@@ -173,7 +173,7 @@ class ObsHistory(ChunkVecEnv):
 class GymChunkVecEnv(ChunkVecEnv):
     """ChunkVecEnv over a list of single gymnasium envs, stepped in-process (IPC costs more than it
     saves on two cores). `reset_to(env, state_id)` puts one env into the identical state for an id.
-    Snapshots need both suite hooks: `snapshot_fn(env) -> dict` (plain data, see suites.snapshot)
+    Snapshots need both suite hooks: `snapshot_fn(env) -> dict` (plain data, see bench.snapshot)
     and `restore_fn(env, dict)`, which set_state calls on an env just reset with reset_to(env, 0),
     so attributes an episode creates (and views into simulator memory) already exist."""
 
@@ -233,7 +233,7 @@ class GymChunkVecEnv(ChunkVecEnv):
             raise NotImplementedError("this suite gives GymChunkVecEnv no restore_fn")
         if len(state["envs"]) != self.num_envs:
             raise ValueError(f"snapshot of {len(state['envs'])} envs restored into {self.num_envs}")
-        from suites.snapshot import generator_from_state
+        from bench.snapshot import generator_from_state
 
         for env, sub in zip(self.envs, state["envs"]):
             self._reset_to(env, 0)

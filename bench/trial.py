@@ -21,13 +21,13 @@ from bench.device import move_nets, resolve_device
 from bench.evaluation import Evaluator, wrap_env
 from bench.export import EvalParts, policy_blob, save_blob
 from bench.memory import memory_limit
+from bench.method import EVAL_SAMPLER, TrialContext
 from bench.overrides import config_hash, trial_config
 from bench.pretrain import build_policy, pretrain
 from bench.results import trial_id
 from bench.rollout import Counters
 from bench.seeding import derive_seed, seed_everything
-from methods.base import EVAL_SAMPLER, TrialContext
-from suites.base import stacked_spec, state_from_tensors
+from bench.suite import stacked_spec, state_from_tensors
 
 # the only columns that differ between identical runs
 TIMING_COLUMNS = ("wall_s", "eval_s", "pretrain_s", "finished_at")
@@ -146,13 +146,12 @@ def _run(spec: TrialSpec, t0: float):
     def evaluate_now(iteration: int, metrics: dict[str, float]):
         nonlocal nfe_eval
         nfe_before = policy.nfe
-        # common random numbers: every evaluation of a trial uses the same states and the same noise,
-        # so differences between evaluation points are not sampling noise
-        saved = ctx.generator
-        ctx.generator = evaluator.generator
+        # common random numbers: every evaluation of a trial uses the same states and the same noise (the
+        # evaluator's generator, passed explicitly), so differences between evaluation points are not
+        # sampling noise
         te = time.perf_counter()
-        rets, succ, eval_steps = evaluator.run(normalizer, lambda o: method.act(o, env_spec.eval_deterministic))
-        ctx.generator = saved
+        rets, succ, eval_steps = evaluator.run(
+            normalizer, lambda o: method.act(o, env_spec.eval_deterministic, evaluator.generator))
         nfe_eval += policy.nfe - nfe_before
         norm = suite.normalized_score(spec.task, rets, succ)
         records.append({

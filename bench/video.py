@@ -70,7 +70,7 @@ def record(policy, suite, task: str, state_ids: np.ndarray, out_dir: Path, seed:
 
     from bench.evaluation import wrap_env
     from bench.seeding import derive_seed
-    from suites.base import ObsHistory
+    from bench.suite import ObsHistory
 
     out_dir.mkdir(parents=True, exist_ok=True)
     env = wrap_env(suite.make_env(task, 1, derive_seed(suite.name, task, "video-env")), policy.raw_spec)

@@ -1,5 +1,5 @@
 """DLPO (Chen et al. 2024): policy gradient over denoising steps plus the diffusion (denoising) loss
-as a regularizer toward the demonstration manifold (ALGORITHMS.md §6).
+as a regularizer toward the demonstration manifold.
 
 Each iteration: n_groups initial states x G episodes with a stochastic sampler (per-step Gaussian
 log-probs stored at rollout). Each episode's score becomes an advantage, normalized within its
@@ -29,19 +29,18 @@ from typing import Literal
 import numpy as np
 import torch
 
-from bench.groups import group_rollout
+from bench.grouppg import GroupPGMethod
 from bench.policies.diffusion import SamplerConfig
-from bench.ppo import chain_step_loss, mean_stats, minibatches, optimizer_step
+from bench.ppo import chain_step_loss
 from bench.pretrain import demo_tensors, get_demos, split_demos
 from bench.registry import register_method
-from methods.base import GroupMethod
 
 
 @dataclass(frozen=True)
 class DLPOConfig:
     n_groups: int = 8  # initial states per iteration
     group_size: int = 8  # episodes per initial state
-    sampler: Literal["ddpm", "ddim", "sde"] = "ddpm"  # the evaluation sampler, with the std floors of §0
+    sampler: Literal["ddpm", "ddim", "sde"] = "ddpm"  # the evaluation sampler, with the std floors below
     sampler_steps: int | None = None  # None = K (ddpm needs K)
     eta: float = 1.0  # ddim only
     adv_norm: Literal["group", "batch"] = "group"  # (r - mean) / std within the initial-state group or the batch
@@ -51,7 +50,7 @@ class DLPOConfig:
     clip: float = 0.01  # PPO clip; matches the mean log-prob reduction (~0.2 with "sum")
     logprob_reduce: Literal["mean", "sum"] = "mean"
     alpha: float = 1.0  # weight of the reward (policy-gradient) term; the paper's alpha = 1
-    beta: float = 0.01  # weight of the denoising term (paper: 1; see the README for why 0.01 here); 0 = DDPO
+    beta: float = 0.01  # weight of the denoising term (paper: 1; docs/methods.md says why 0.01); 0 = DDPO
     penalty_mode: Literal["additive", "reward_shaping"] = "additive"
     bc_batch_size: int = 256  # demo chunks per minibatch for the additive denoising term
     actor_lr: float = 1e-4
@@ -69,9 +68,9 @@ def batch_advantages(scores: np.ndarray, clip: float, eps: float = 1e-8) -> np.n
 
 
 @register_method("dlpo")
-class DLPO(GroupMethod):
+class DLPO(GroupPGMethod):
     Config = DLPOConfig
-    transient = (*GroupMethod.transient, "demos")  # the training split of the cached demos
+    transient = (*GroupPGMethod.transient, "demos")  # the training split of the cached demos
     policy = "diffusion"
     def __init__(self, cfg: DLPOConfig, ctx):
         super().__init__(cfg, ctx)
@@ -82,7 +81,7 @@ class DLPO(GroupMethod):
         self.opt = torch.optim.Adam(self.actor.net.parameters(), lr=cfg.actor_lr)
         # (obs, chunks) of the demonstrations, kept in a tuple: derived data, not checkpointed state
         self.demos = self.load_demos() if cfg.penalty_mode == "additive" and cfg.beta > 0 else None
-        self.iteration = 0
+        self.start_groups()
 
     def load_demos(self) -> tuple[torch.Tensor, torch.Tensor]:
         """The training part of the trial's demonstrations: the episodes behaviour cloning trained on
@@ -139,37 +138,31 @@ class DLPO(GroupMethod):
             stats["bc_loss"] = bc.item()
         return loss, {**st, **stats}
 
-    # --- rollout -> advantages -> loss -> update -------------------------------------------
-    def train_iteration(self):
-        cfg = self.cfg
-        nfe0 = self.actor.nfe
+    # --- the sampler, the update items and their loss (the loop is bench.grouppg's) ----------
+    def group_policy_fn(self, obs):
+        out = self.actor.sample(obs, self.sampler, generator=self.ctx.generator, timesteps=self.ts)
+        return out.actions, {"actions": out.actions, "chain": out.chain, "logprob": out.logprob}
 
-        def policy_fn(obs):
-            out = self.actor.sample(obs, self.sampler, generator=self.ctx.generator, timesteps=self.ts)
-            return out.actions, {"actions": out.actions, "chain": out.chain, "logprob": out.logprob}
+    def advantage_mode(self):
+        return "std" if self.cfg.adv_norm == "group" else "none"  # batch: recomputed from the scores
 
-        adv_mode = "std" if cfg.adv_norm == "group" else "none"  # batch: recomputed from the scores below
-        batch = group_rollout(self.ctx, policy_fn, cfg.n_groups, cfg.group_size, self.iteration, cfg.score,
-                              adv_mode, cfg.adv_clip)
-        if cfg.adv_norm == "batch":
-            adv = batch_advantages(batch.scores, cfg.adv_clip)  # (n_active, G): groups that ran
+    def adjust_advantages(self, batch):
+        if self.cfg.adv_norm == "batch":
+            adv = batch_advantages(batch.scores, self.cfg.adv_clip)  # (n_active, G): groups that ran
             batch.advantages = np.concatenate([adv, np.zeros((len(batch.advantages) - len(adv), adv.shape[1]))])
-        nfe_rollout = self.actor.nfe - nfe0
-        self.iteration += 1
 
+    def prepare_update(self, batch):
+        """(sample, sampler step) pairs over every step; in additive mode only samples with non-zero
+        advantage (they carry no reward signal)."""
         obs, adv, chain, old_logp = batch.real_steps("chain", "logprob")  # chain (M, S + 1, Ta, Da)
-        if cfg.penalty_mode == "additive":  # zero-advantage samples carry no reward signal
+        if self.cfg.penalty_mode == "additive":
             keep = adv != 0
             obs, chain, old_logp, adv = obs[keep], chain[keep], old_logp[keep], adv[keep]
-
         S = chain.shape[1] - 1
-        stats = []
-        if len(obs):
-            for p in minibatches(len(obs) * S, cfg.batch_size, cfg.update_epochs, self.ctx.generator):
-                e, j = p // S, p % S
-                loss, st = self.loss(obs[e], chain[e, j], chain[e, j + 1], j, old_logp[e, j], adv[e],
-                                     chain[e, -1].clamp(-1, 1))
-                optimizer_step(loss, [self.opt], self.ctx.counters, self.actor.net.parameters(), cfg.max_grad_norm)
-                stats.append(st)
-        return {**batch.metrics(), **mean_stats(stats), "nfe_rollout": float(nfe_rollout),
-                "nfe_update": float(self.actor.nfe - nfe0 - nfe_rollout)}
+        return (obs, adv, chain, old_logp), len(obs) * S, {}
+
+    def item_loss(self, data, p):
+        obs, adv, chain, old_logp = data
+        S = chain.shape[1] - 1
+        e, j = p // S, p % S
+        return self.loss(obs[e], chain[e, j], chain[e, j + 1], j, old_logp[e, j], adv[e], chain[e, -1].clamp(-1, 1))

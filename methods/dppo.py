@@ -16,11 +16,11 @@ import torch
 
 from bench.advantage import RunningReturnStd
 from bench.export import EvalParts
+from bench.onpolicy import OnPolicyMethod
 from bench.policies.diffusion import SamplerConfig
 from bench.policies.nets import Critic
-from bench.ppo import chain_step_loss, gae_targets, mean_stats, minibatches, normalize, optimizer_step, pair_value_loss
+from bench.ppo import chain_step_loss, minibatches, normalize, pair_value_loss
 from bench.registry import register_method
-from methods.base import Method
 
 
 @dataclass(frozen=True)
@@ -64,7 +64,7 @@ def denoise_discount(n_steps: int, gamma_denoise: float) -> torch.Tensor:
 
 
 @register_method("dppo")
-class DPPO(Method):
+class DPPO(OnPolicyMethod):
     Config = DPPOConfig
     policy = "diffusion"
     presets = {
@@ -85,52 +85,38 @@ class DPPO(Method):
         self.critic = Critic(ctx.spec.obs_dim, cfg.critic_dims)
         self.actor_opt = torch.optim.Adam(self.actor.net.parameters(), lr=cfg.actor_lr)
         self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.critic_lr)
-        self.collector = ctx.step_collector()
+        self.start_rollouts()
         self.scaler = RunningReturnStd(cfg.n_envs) if cfg.reward_scaling else None
         self.clips = clip_schedule(Kp, cfg.clip_base, cfg.clip, cfg.clip_rate)
         self.discount = denoise_discount(Kp, cfg.gamma_denoise)
-        self.iteration = 0
-
-    def _sample(self, obs, train: bool):
-        return self.actor.sample(obs, self.sampler, train=train, generator=self.ctx.generator,
-                                 frozen=self.frozen, n_frozen=self.n_frozen, record_logprob=train)
 
     def eval_parts(self):
         """Evaluation samples like the rollouts (its std floors, the frozen copy's early steps) without noise
         at the last step."""
         return EvalParts(self.sampler, self.frozen, self.n_frozen)
 
-    def _rollout_step(self, obs):
-        out = self._sample(obs, train=True)
+    def rollout_step(self, obs):
+        out = self.actor.sample(obs, self.sampler, train=True, generator=self.ctx.generator, frozen=self.frozen,
+                                n_frozen=self.n_frozen)
         return out.actions, {"chain": out.chain[:, self.n_frozen:], "logprob": out.logprob[:, self.n_frozen:]}
 
-    def train_iteration(self):
-        cfg, Kp = self.cfg, self.cfg.ft_denoising_steps
-        batch = self.collector.collect(self._rollout_step, cfg.n_steps)
-        adv, ret, _ = gae_targets(batch, self.critic, cfg.gamma, cfg.gae_lambda, self.scaler)
-        obs = batch.obs.flatten(0, 1)  # (M, obs_dim), M = T * N env steps
-        chain = batch.extras["chain"].flatten(0, 1)  # (M, K'+1, Ta, Da)
-        old_logp = batch.extras["logprob"].flatten(0, 1)  # (M, K')
-        adv, ret = adv.flatten(), ret.flatten()
-        warmup = self.iteration < cfg.critic_warmup_iters
-        self.iteration += 1
+    # minibatches sample (env step, trained denoising step) pairs p: env step p // K', step p % K' (0 = noisiest)
+    def minibatch_indices(self, n):
+        return minibatches(n * self.cfg.ft_denoising_steps, self.cfg.batch_size, self.cfg.update_epochs,
+                           self.ctx.generator)
 
-        stats = []
-        for p in minibatches(len(obs) * Kp, cfg.batch_size, cfg.update_epochs, self.ctx.generator):
-            e, i = p // Kp, p % Kp  # env-step sample, trained-step index (0 = noisiest)
-            v_loss = pair_value_loss(self.critic, obs, ret, e)
-            if warmup:
-                loss, st = cfg.vf_coef * v_loss, {"pg_loss": 0.0, "approx_kl": 0.0, "clipfrac": 0.0}
-            else:
-                a = normalize(adv[e]) * self.discount[i]
-                pg, st = chain_step_loss(self.actor, self.sampler, obs[e], chain[e, i], chain[e, i + 1],
-                                         i + self.n_frozen, old_logp[e, i], a, self.clips[i])
-                loss = pg + cfg.vf_coef * v_loss
-            opts = [self.critic_opt] if warmup else [self.actor_opt, self.critic_opt]
-            optimizer_step(loss, opts, self.ctx.counters, self.actor.net.parameters(), cfg.max_grad_norm)
-            stats.append({**st, "v_loss": v_loss.item()})
-            if cfg.target_kl is not None and st["approx_kl"] > cfg.target_kl:
-                break
-        out = mean_stats(stats)
-        out.pop("kl_ref", None)
-        return out
+    def value_loss(self, obs, ret, p):
+        return pair_value_loss(self.critic, obs, ret, p // self.cfg.ft_denoising_steps)
+
+    def policy_loss(self, obs, extras, adv, p):
+        Kp = self.cfg.ft_denoising_steps
+        e, i = p // Kp, p % Kp
+        chain, old_logp = extras["chain"], extras["logprob"]  # (M, K'+1, Ta, Da), (M, K')
+        a = normalize(adv[e]) * self.discount[i]
+        pg, st = chain_step_loss(self.actor, self.sampler, obs[e], chain[e, i], chain[e, i + 1], i + self.n_frozen,
+                                 old_logp[e, i], a, self.clips[i])
+        st.pop("kl_ref")
+        return pg, st
+
+    def optimizers(self, warmup):
+        return [self.critic_opt] if warmup else [self.actor_opt, self.critic_opt]

@@ -8,7 +8,7 @@ and the update uses the same draws in every epoch:
     ratio_mode "averaged" (FPO):   r = exp(mean_j l_j(theta_old) - mean_j l_j(theta)), one ratio per env step;
     ratio_mode "per_sample" (FPO++): r_j = exp(l_j(theta_old) - l_j(theta)), every draw its own clipped term.
 PPO's clip, a critic with GAE, no entropy term; evaluation runs the same ODE, noise free.
-Readings and deviations: README, "FPO".
+Readings and deviations: docs/methods.md, "FPO".
 """
 
 from __future__ import annotations
@@ -16,20 +16,19 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Literal
 
-import numpy as np
 import torch
 
 from bench.advantage import RunningReturnStd
+from bench.onpolicy import OnPolicyMethod
 from bench.policies.nets import Critic
-from bench.ppo import clipped_policy_loss, gae_targets, mean_stats, minibatches, normalize, optimizer_step
+from bench.ppo import clipped_policy_loss, normalize
 from bench.registry import register_method
-from methods.base import Method
 
 
 @dataclass(frozen=True)
 class FPOConfig:
     # No FPO reference config exists for these suites; rollout and critic follow the harness's on-policy
-    # methods, the estimator and clip follow the FPO paper's code (README, "FPO").
+    # methods, the estimator and clip follow the FPO paper's code (docs/methods.md, "FPO").
     n_envs: int = 40
     n_steps: int = 500
     update_epochs: int = 10
@@ -59,11 +58,11 @@ def fpo_ratio(loss_new: torch.Tensor, loss_old: torch.Tensor, mode: str) -> torc
 
 
 @register_method("fpo")
-class FPO(Method):
+class FPO(OnPolicyMethod):
     Config = FPOConfig
     policy = "flow"
     eval_sampler = "flow-ode"
-    transient = (*Method.transient, "actor_params")
+    transient = (*OnPolicyMethod.transient, "actor_params")
     presets = {"manipulation": {"gamma": 0.999, "n_envs": 50, "critic_warmup_iters": 2}}
 
     def __init__(self, cfg: FPOConfig, ctx):
@@ -73,15 +72,14 @@ class FPO(Method):
         self.actor_params = list(self.actor.net.parameters())
         self.actor_opt = torch.optim.Adam(self.actor_params, lr=cfg.actor_lr)
         self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.critic_lr)
-        self.collector = ctx.step_collector()
+        self.start_rollouts()
         self.scaler = RunningReturnStd(cfg.n_envs) if cfg.reward_scaling else None
-        self.iteration = 0
 
     def cfm(self, obs, actions, t, eps) -> torch.Tensor:
         return self.actor.cfm_losses(obs, actions, t, eps, executed_only=self.cfg.cfm_scope == "executed")
 
     @torch.no_grad()
-    def _rollout_step(self, obs):
+    def rollout_step(self, obs):
         cfg, gen = self.cfg, self.ctx.generator
         actions, _ = self.actor.sample(obs, gen)
         if cfg.action_perturb_std > 0:  # the perturbed chunk is what runs and what the losses score
@@ -91,34 +89,17 @@ class FPO(Method):
         eps = torch.randn(B, cfg.n_mc, *self.actor.shape, generator=gen)
         return actions, {"actions": actions, "t": t, "eps": eps, "cfm_old": self.cfm(obs, actions, t, eps)}
 
-    def train_iteration(self):
-        cfg = self.cfg
-        batch = self.collector.collect(self._rollout_step, cfg.n_steps)
-        adv, ret, _ = gae_targets(batch, self.critic, cfg.gamma, cfg.gae_lambda, self.scaler)
-        ex = {k: v.flatten(0, 1) for k, v in batch.extras.items()}
-        obs, adv, ret = batch.obs.flatten(0, 1), adv.flatten(), ret.flatten()
-        warmup = self.iteration < cfg.critic_warmup_iters
-        self.iteration += 1
+    def policy_loss(self, obs, ex, adv, i):
+        new = self.cfm(obs[i], ex["actions"][i], ex["t"][i], ex["eps"][i])
+        log_ratio = fpo_ratio(new, ex["cfm_old"][i], self.cfg.ratio_mode)
+        a = normalize(adv[i])
+        a = a if log_ratio.dim() == 1 else a[:, None].expand_as(log_ratio)
+        pg, kl, clipfrac = clipped_policy_loss(log_ratio, torch.zeros_like(log_ratio), a, self.cfg.clip)
+        return pg, {"pg_loss": pg.item(), "approx_kl": kl.item(), "clipfrac": clipfrac.item(),
+                    "abs_log_ratio": log_ratio.abs().mean().item(), "cfm_loss": new.mean().item()}
 
-        stats = []
-        for i in minibatches(len(obs), cfg.batch_size, cfg.update_epochs, self.ctx.generator):
-            v_loss = 0.5 * ((self.critic(obs[i]) - ret[i]) ** 2).mean()
-            if warmup:
-                loss, st = cfg.vf_coef * v_loss, {"pg_loss": 0.0, "approx_kl": 0.0, "clipfrac": 0.0}
-            else:
-                new = self.cfm(obs[i], ex["actions"][i], ex["t"][i], ex["eps"][i])
-                log_ratio = fpo_ratio(new, ex["cfm_old"][i], cfg.ratio_mode)
-                a = normalize(adv[i])
-                a = a if log_ratio.dim() == 1 else a[:, None].expand_as(log_ratio)
-                pg, kl, clipfrac = clipped_policy_loss(log_ratio, torch.zeros_like(log_ratio), a, cfg.clip)
-                loss = pg + cfg.vf_coef * v_loss
-                st = {"pg_loss": pg.item(), "approx_kl": kl.item(), "clipfrac": clipfrac.item(),
-                      "abs_log_ratio": log_ratio.abs().mean().item(), "cfm_loss": new.mean().item()}
-            opts = [self.critic_opt] if warmup else [self.actor_opt, self.critic_opt]
-            optimizer_step(loss, opts, self.ctx.counters, self.actor_params, cfg.max_grad_norm)
-            stats.append({**st, "v_loss": v_loss.item()})
-        out = mean_stats(stats)
-        if batch.episode_returns:
-            out.update(train_return=float(np.mean(batch.episode_returns)),
-                       train_success=float(np.mean(batch.episode_successes)))
-        return out
+    def optimizers(self, warmup):
+        return [self.critic_opt] if warmup else [self.actor_opt, self.critic_opt]
+
+    def clip_params(self):
+        return self.actor_params

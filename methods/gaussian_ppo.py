@@ -1,7 +1,8 @@
 """Gaussian PPO: the DPPO paper's Gaussian baseline, fine-tuning a BC-pretrained MLP Gaussian policy
 over action chunks (or training it from scratch with `--set init=scratch`).
 
-Reads top to bottom: config -> rollout -> advantages (GAE, truncation bootstrapped) -> PPO update.
+The on-policy loop (rollout -> GAE, truncation bootstrapped -> minibatched PPO) is bench.onpolicy's;
+this file holds the Gaussian sampler and its clipped loss.
 """
 
 from __future__ import annotations
@@ -9,14 +10,13 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Literal
 
-import numpy as np
 import torch
 
 from bench.advantage import RunningReturnStd
+from bench.onpolicy import OnPolicyMethod
 from bench.policies.nets import Critic
-from bench.ppo import clipped_policy_loss, gae_targets, mean_stats, minibatches, normalize, optimizer_step
+from bench.ppo import clipped_policy_loss, normalize
 from bench.registry import register_method
-from methods.base import Method
 
 
 @dataclass(frozen=True)
@@ -48,9 +48,9 @@ class GaussianPPOConfig:
 
 
 @register_method("gaussian_ppo")
-class GaussianPPO(Method):
+class GaussianPPO(OnPolicyMethod):
     Config = GaussianPPOConfig
-    transient = (*Method.transient, "actor_params", "clip_params")  # references to the policy's parameters
+    transient = (*OnPolicyMethod.transient, "actor_params", "clip_param_list")  # references to parameters
     eval_sampler = "gaussian-mean"
     policy = "gaussian"
     presets = {
@@ -72,45 +72,31 @@ class GaussianPPO(Method):
         self.critic = Critic(ctx.spec.obs_dim, cfg.critic_dims, cfg.critic_activation)
         # one Adam, two parameter groups: the same update as two optimizers, one call per step
         self.actor_params = list(self.actor.parameters())
-        self.clip_params = self.actor_params + (list(self.critic.parameters()) if cfg.grad_clip_scope == "all" else [])
+        self.clip_param_list = self.actor_params + (list(self.critic.parameters()) if cfg.grad_clip_scope == "all"
+                                                    else [])
         self.opt = torch.optim.Adam([{"params": self.actor_params, "lr": cfg.actor_lr},
                                      {"params": self.critic.parameters(), "lr": cfg.critic_lr}], foreach=True)
-        self.collector = ctx.step_collector()
+        self.start_rollouts()
         self.scaler = RunningReturnStd(cfg.n_envs) if cfg.reward_scaling else None
-        self.iteration = 0
 
-    def _rollout_step(self, obs):
+    def rollout_step(self, obs):
         actions, logp = self.actor.sample(obs, self.ctx.generator, noise_clip=self.cfg.noise_clip,
                                           reduce=self.cfg.logprob_reduce)
         return actions, {"actions": actions, "logprob": logp}
 
-    def train_iteration(self):
+    def policy_loss(self, obs, extras, adv, i):
         cfg = self.cfg
-        batch = self.collector.collect(self._rollout_step, cfg.n_steps)
-        adv, ret, _ = gae_targets(batch, self.critic, cfg.gamma, cfg.gae_lambda, self.scaler)
-        obs, actions = batch.obs.flatten(0, 1), batch.extras["actions"].flatten(0, 1)
-        old_logp, adv, ret = batch.extras["logprob"].flatten(), adv.flatten(), ret.flatten()
-        warmup = self.iteration < cfg.critic_warmup_iters
-        self.iteration += 1
+        new_logp = self.actor.logprob(self.actor.mean(obs[i]), extras["actions"][i], reduce=cfg.logprob_reduce)
+        pg, kl, clipfrac = clipped_policy_loss(new_logp, extras["logprob"][i], normalize(adv[i]), cfg.clip)
+        loss = pg - cfg.ent_coef * self.actor.entropy() if cfg.ent_coef else pg
+        return loss, {"pg_loss": pg.item(), "approx_kl": kl.item(), "clipfrac": clipfrac.item()}
 
-        stats = []
-        for i in minibatches(len(obs), cfg.batch_size, cfg.update_epochs, self.ctx.generator):
-            v_loss = 0.5 * ((self.critic(obs[i]) - ret[i]) ** 2).mean()
-            if warmup:  # critic only: the actor's parameters get no gradient, so Adam skips them
-                loss, pg, kl, clipfrac = cfg.vf_coef * v_loss, *torch.zeros(3)
-            else:
-                new_logp = self.actor.logprob(self.actor.mean(obs[i]), actions[i], reduce=cfg.logprob_reduce)
-                pg, kl, clipfrac = clipped_policy_loss(new_logp, old_logp[i], normalize(adv[i]), cfg.clip)
-                loss = pg + cfg.vf_coef * v_loss
-                if cfg.ent_coef:
-                    loss = loss - cfg.ent_coef * self.actor.entropy()
-            optimizer_step(loss, [self.opt], self.ctx.counters, self.clip_params, cfg.max_grad_norm)
-            stats.append({"pg_loss": pg.item(), "v_loss": v_loss.item(), "approx_kl": kl.item(),
-                          "clipfrac": clipfrac.item()})
-            if cfg.target_kl is not None and kl.item() > cfg.target_kl:
-                break
-        out = {**mean_stats(stats), "std": self.actor.std().mean().item()}
-        if batch.episode_returns:  # training episodes that ended in this batch (exploration noise included)
-            out.update(train_return=float(np.mean(batch.episode_returns)),
-                       train_success=float(np.mean(batch.episode_successes)))
-        return out
+    def optimizers(self, warmup):
+        # warm-up: the actor's parameters get no gradient, so Adam skips them
+        return [self.opt]
+
+    def clip_params(self):
+        return self.clip_param_list
+
+    def end_iteration(self):
+        return {"std": self.actor.std().mean().item()}

@@ -1,4 +1,4 @@
-"""GRPO for diffusion policies (DanceGRPO / Flow-GRPO adapted to episodes; see ALGORITHMS.md §3).
+"""GRPO for diffusion policies (DanceGRPO / Flow-GRPO adapted to episodes).
 
 No critic. Each iteration: n_groups initial states x G episodes with a stochastic sampler; each
 episode's score is normalized within its group; the advantage is broadcast to every env step and
@@ -16,11 +16,10 @@ from typing import Literal
 import numpy as np
 import torch
 
-from bench.groups import group_rollout
+from bench.grouppg import GroupPGMethod
 from bench.policies.diffusion import SamplerConfig
-from bench.ppo import chain_step_loss, mean_stats, minibatches, optimizer_step
+from bench.ppo import chain_step_loss
 from bench.registry import register_method
-from methods.base import GroupMethod
 
 
 @dataclass(frozen=True)
@@ -48,9 +47,10 @@ class GRPOConfig:
 
 
 @register_method("grpo")
-class GRPO(GroupMethod):
+class GRPO(GroupPGMethod):
     Config = GRPOConfig
     policy = "diffusion"
+    transient = (*GroupPGMethod.transient, "mask")  # this iteration's stochastic steps (sampling_plan)
     def __init__(self, cfg, ctx):
         super().__init__(cfg, ctx)
         self.actor = ctx.policy
@@ -58,7 +58,7 @@ class GRPO(GroupMethod):
         self.sampler = SamplerConfig(cfg.sampler, cfg.sampler_steps, cfg.eta, cfg.min_sampling_std,
                                      cfg.min_logprob_std, logprob_reduce=cfg.logprob_reduce)
         self.opt = torch.optim.Adam(self.actor.net.parameters(), lr=cfg.actor_lr)
-        self.iteration = 0
+        self.start_groups()
 
     # --- what the GRPO variants change -------------------------------------------------------
     def sampling_plan(self) -> tuple[torch.Tensor, np.ndarray]:
@@ -66,44 +66,40 @@ class GRPO(GroupMethod):
         ts = self.actor.timesteps(self.sampler)
         return ts, np.ones(len(ts) - 1, bool)
 
-    # --- rollout -> advantages -> loss -> update -------------------------------------------
-    def train_iteration(self):
+    # --- the sampler, the update items and their loss (the loop is bench.grouppg's) ----------
+    def group_policy_fn(self, obs):
         cfg = self.cfg
-        ts, mask = self.sampling_plan()
-        nfe0 = self.actor.nfe
+        x_K = None
+        if cfg.init_same_noise:  # one x_K per group, repeated for its G members
+            base = torch.randn(len(obs) // cfg.group_size, *self.actor.shape, generator=self.ctx.generator)
+            x_K = base.repeat_interleave(cfg.group_size, 0)
+        out = self.actor.sample(obs, self.sampler, generator=self.ctx.generator, stochastic_mask=self.mask,
+                                timesteps=self.ts, init_noise=x_K)
+        return out.actions, {"actions": out.actions, "chain": out.chain, "logprob": out.logprob}
 
-        def policy_fn(obs):
-            x_K = None
-            if cfg.init_same_noise:  # one x_K per group, repeated for its G members
-                base = torch.randn(len(obs) // cfg.group_size, *self.actor.shape, generator=self.ctx.generator)
-                x_K = base.repeat_interleave(cfg.group_size, 0)
-            out = self.actor.sample(obs, self.sampler, generator=self.ctx.generator, stochastic_mask=mask,
-                                    timesteps=ts, init_noise=x_K)
-            return out.actions, {"actions": out.actions, "chain": out.chain, "logprob": out.logprob}
+    def train_iteration(self):
+        self.ts, self.mask = self.sampling_plan()  # this iteration's steps (MixGRPO moves its window)
+        return super().train_iteration()
 
-        batch = group_rollout(self.ctx, policy_fn, cfg.n_groups, cfg.group_size, self.iteration, cfg.score,
-                              cfg.adv_mode, cfg.adv_clip)
-        nfe_rollout = self.actor.nfe - nfe0
-        self.iteration += 1
-
+    def prepare_update(self, batch):
+        """(sample, trained step) pairs over samples with non-zero advantage (zero-variance groups carry
+        no signal); each sample gets its own random subset of the stochastic steps but the last."""
+        cfg = self.cfg
         obs, adv, chain, old_logp = batch.real_steps("chain", "logprob")  # chain (M, S + 1, Ta, Da)
-        keep = adv != 0  # zero-variance groups carry no signal
+        keep = adv != 0
         obs, chain, old_logp, adv = obs[keep], chain[keep], old_logp[keep], adv[keep]
-
-        steps = np.flatnonzero(mask[:-1])  # the last step is never trained
+        steps = np.flatnonzero(self.mask[:-1])  # the last step is never trained
         n_train = max(1, int(round(cfg.timestep_fraction * len(steps))))
-        stats = []
+        js = torch.zeros(0, n_train, dtype=torch.long)
         if len(obs) and len(steps):
-            # pairs (sample, trained step); each sample gets its own random subset of steps
             sub = torch.stack([torch.randperm(len(steps), generator=self.ctx.generator)[:n_train]
                                for _ in range(len(obs))])
             js = torch.as_tensor(steps)[sub]  # (M, n_train)
-            for p in minibatches(js.numel(), cfg.batch_size, cfg.update_epochs, self.ctx.generator):
-                e, j = p // n_train, js.flatten()[p]
-                loss, st = chain_step_loss(self.actor, self.sampler, obs[e], chain[e, j], chain[e, j + 1], j,
-                                           old_logp[e, j], adv[e], cfg.clip, ts, self.reference, cfg.beta,
-                                           cfg.kl_to)
-                optimizer_step(loss, [self.opt], self.ctx.counters, self.actor.net.parameters(), cfg.max_grad_norm)
-                stats.append(st)
-        return {**batch.metrics(), **mean_stats(stats), "trained_steps": float(n_train),
-                "nfe_rollout": float(nfe_rollout), "nfe_update": float(self.actor.nfe - nfe0 - nfe_rollout)}
+        return (obs, adv, chain, old_logp, js), js.numel(), {"trained_steps": float(n_train)}
+
+    def item_loss(self, data, p):
+        cfg = self.cfg
+        obs, adv, chain, old_logp, js = data
+        e, j = p // js.shape[1], js.flatten()[p]
+        return chain_step_loss(self.actor, self.sampler, obs[e], chain[e, j], chain[e, j + 1], j, old_logp[e, j],
+                               adv[e], cfg.clip, self.ts, self.reference, cfg.beta, cfg.kl_to)

@@ -1,5 +1,5 @@
 """NCDPO (Yang et al. 2025): the diffusion policy as a noise-conditioned deterministic policy, fine-tuned
-by backpropagation through every denoising step (ALGORITHMS.md §7).
+by backpropagation through every denoising step.
 
 Rollout: every noise of the chain (x_K and the per-step z_K..z_1, clamped to +-3) is pre-sampled and
 stored; a^0 = f_theta(s, z) is the fine-tuning sampler (DDPM, std floored at min_sampling_std on every
@@ -20,15 +20,14 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Literal
 
-import numpy as np
 import torch
 
 from bench.advantage import RunningReturnStd
+from bench.onpolicy import NO_POLICY_STATS, OnPolicyMethod
 from bench.policies.diffusion import SamplerConfig
 from bench.policies.nets import Critic
-from bench.ppo import clipped_policy_loss, gae_targets, mean_stats, minibatches, normalize
+from bench.ppo import clipped_policy_loss, normalize
 from bench.registry import register_method
-from methods.base import Method
 
 
 @dataclass(frozen=True)
@@ -58,7 +57,7 @@ class NCDPOConfig:
 
 
 @register_method("ncdpo")
-class NCDPO(Method):
+class NCDPO(OnPolicyMethod):
     Config = NCDPOConfig
     policy = "diffusion"
     presets = {
@@ -77,9 +76,8 @@ class NCDPO(Method):
         self.critic = Critic(ctx.spec.obs_dim, cfg.critic_dims)
         self.actor_opt = torch.optim.Adam(self.actor.net.parameters(), lr=cfg.actor_lr)
         self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.critic_lr)
-        self.collector = ctx.step_collector()
+        self.start_rollouts()
         self.scaler = RunningReturnStd(cfg.n_envs) if cfg.reward_scaling else None
-        self.iteration = 0
 
     # --- the noise-conditioned policy ------------------------------------------------------
     def forward_chain(self, obs, x_init, noise):
@@ -91,7 +89,7 @@ class NCDPO(Method):
         out = self.forward_chain(obs, x_init, noise)
         return self.actor.gaussian_logprob(x0, out.last_mean, out.last_std, self.sampler)
 
-    def _rollout_step(self, obs):
+    def rollout_step(self, obs):
         x_init, noise = self.actor.draw_noise(len(obs), self.sampler, self.ctx.generator, self.ts)
         out = self.forward_chain(obs, x_init, noise)
         logp = self.actor.gaussian_logprob(out.x0, out.last_mean, out.last_std, self.sampler)
@@ -111,39 +109,24 @@ class NCDPO(Method):
                 stats[k] += w * v.item()
         return stats
 
-    # --- rollout -> advantages -> update ---------------------------------------------------
-    def train_iteration(self):
-        cfg = self.cfg
-        nfe0 = self.actor.nfe
-        batch = self.collector.collect(self._rollout_step, cfg.n_steps)
-        nfe_rollout = self.actor.nfe - nfe0
-        adv, ret, _ = gae_targets(batch, self.critic, cfg.gamma, cfg.gae_lambda, self.scaler)
-        obs = batch.obs.flatten(0, 1)  # (M, obs_dim), M = T * N env steps
-        ex = {k: v.flatten(0, 1) for k, v in batch.extras.items()}
-        adv, ret = adv.flatten(), ret.flatten()
-        warmup = self.iteration < cfg.critic_warmup_iters
-        self.iteration += 1
+    # --- the update of one minibatch (the loop around it is bench.onpolicy's) --------------------
+    def optimizers(self, warmup):
+        return [self.critic_opt] if warmup else [self.actor_opt, self.critic_opt]
 
-        stats = []
-        for i in minibatches(len(obs), cfg.batch_size, cfg.update_epochs, self.ctx.generator):
-            self.actor_opt.zero_grad(), self.critic_opt.zero_grad()
-            v_loss = 0.5 * ((self.critic(obs[i]) - ret[i]) ** 2).mean()
-            (cfg.vf_coef * v_loss).backward()
-            st = {"pg_loss": 0.0, "approx_kl": 0.0, "clipfrac": 0.0}
-            if not warmup:
-                st = self.policy_loss_backward(obs[i], ex["x_init"][i], ex["noise"][i], ex["x0"][i],
-                                               ex["logprob"][i], normalize(adv[i]))
-                if cfg.max_grad_norm is not None:
-                    torch.nn.utils.clip_grad_norm_(self.actor.net.parameters(), cfg.max_grad_norm)
-                self.actor_opt.step()
-            self.critic_opt.step()
-            self.ctx.counters.grad_steps += 1
-            stats.append({**st, "v_loss": v_loss.item()})
-            if cfg.target_kl is not None and st["approx_kl"] > cfg.target_kl:
-                break
-        out = {**mean_stats(stats), "nfe_rollout": float(nfe_rollout),
-               "nfe_update": float(self.actor.nfe - nfe0 - nfe_rollout)}
-        if batch.episode_returns:  # rollout episodes that ended in this batch (training noise included)
-            out.update(train_return=float(np.mean(batch.episode_returns)),
-                       train_success=float(np.mean(batch.episode_successes)))
-        return out
+    def update_minibatch(self, obs, ex, adv, ret, i, warmup):
+        """Critic loss and the policy loss backpropagated in micro-batches (policy_loss_backward), then one
+        step of each optimizer."""
+        cfg = self.cfg
+        self.actor_opt.zero_grad(), self.critic_opt.zero_grad()
+        v_loss = self.value_loss(obs, ret, i)
+        (cfg.vf_coef * v_loss).backward()
+        st = dict(NO_POLICY_STATS)
+        if not warmup:
+            st = self.policy_loss_backward(obs[i], ex["x_init"][i], ex["noise"][i], ex["x0"][i], ex["logprob"][i],
+                                           normalize(adv[i]))
+            if cfg.max_grad_norm is not None:
+                torch.nn.utils.clip_grad_norm_(self.actor.net.parameters(), cfg.max_grad_norm)
+            self.actor_opt.step()
+        self.critic_opt.step()
+        self.ctx.counters.grad_steps += 1
+        return {**st, "v_loss": v_loss.item()}

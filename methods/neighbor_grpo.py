@@ -17,11 +17,9 @@ from typing import Literal
 
 import torch
 
-from bench.groups import group_rollout
+from bench.grouppg import GroupPGMethod
 from bench.policies.diffusion import SamplerConfig
-from bench.ppo import mean_stats, minibatches, optimizer_step
 from bench.registry import register_method
-from methods.base import GroupMethod
 
 
 @dataclass(frozen=True)
@@ -60,7 +58,7 @@ def candidate_logits(pred, cands, alive, temperature: float, reduce: str):
 
 
 @register_method("neighbor_grpo")
-class NeighborGRPO(GroupMethod):
+class NeighborGRPO(GroupPGMethod):
     Config = NeighborGRPOConfig
     eval_sampler = "ode"
     policy = "diffusion"
@@ -70,13 +68,13 @@ class NeighborGRPO(GroupMethod):
         self.sampler = SamplerConfig("ode", cfg.sampler_steps)
         self.ts = self.actor.timesteps(self.sampler)
         self.opt = torch.optim.Adam(self.actor.net.parameters(), lr=cfg.actor_lr)
-        self.iteration = 0
+        self.start_groups()
 
     def eval_sampler_config(self):
         """The sampler it fine-tunes: the deterministic ODE (not the harness's DDPM)."""
         return self.sampler
 
-    def _policy_fn(self, obs):
+    def group_policy_fn(self, obs):
         base = torch.randn(self.cfg.n_groups, *self.actor.shape, generator=self.ctx.generator)
         x_K = perturbed_noise(base, self.cfg.group_size, self.cfg.sigma, self.ctx.generator)
         out = self.actor.sample(obs, self.sampler, generator=self.ctx.generator, init_noise=x_K,
@@ -104,13 +102,10 @@ class NeighborGRPO(GroupMethod):
         return candidate_logits(mean, chain[t, g, :, j + 1], alive[t, g], self.cfg.temperature,
                                 self.cfg.distance_reduce)
 
-    def train_iteration(self):
+    def prepare_update(self, batch):
+        """Items (t, g, anchor b, step j) of live groups, with the softmax log-probs under the rollout
+        weights."""
         cfg = self.cfg
-        nfe0 = self.actor.nfe
-        batch = group_rollout(self.ctx, self._policy_fn, cfg.n_groups, cfg.group_size, self.iteration,
-                              cfg.score, cfg.adv_mode, cfg.adv_clip, cfg.quasi_p)
-        nfe_rollout = self.actor.nfe - nfe0
-        self.iteration += 1
         ep = batch.episodes
         T, G = ep.mask.shape[0], cfg.group_size
         obs = ep.obs.view(T, cfg.n_groups, G, -1)
@@ -119,22 +114,23 @@ class NeighborGRPO(GroupMethod):
         adv = torch.as_tensor(batch.advantages, dtype=torch.float32)  # (n_groups, G)
         live_groups = torch.as_tensor(~batch.degenerate)
         items = self._items(alive & live_groups[None, :, None])
-        stats = []
+        old = None
         if len(items):
             with torch.no_grad():
                 old = self._logits(items, obs, chain, alive)
-            for p in minibatches(len(items), cfg.batch_size, cfg.update_epochs, self.ctx.generator):
-                it, valid = items[p], alive[items[p, 0], items[p, 1]]
-                new = self._logits(it, obs, chain, alive)
-                # clamp before exp: softmax log-probs can move by tens, and the clip caps the gain anyway
-                log_ratio = torch.where(valid, new - old[p], torch.zeros_like(new)).clamp(-10, 10)
-                ratio, a = log_ratio.exp(), adv[it[:, 1]]
-                surr = torch.min(ratio * a, ratio.clamp(1 - cfg.clip, 1 + cfg.clip) * a)
-                loss = -(surr * valid).sum() / valid.sum()
-                optimizer_step(loss, [self.opt], self.ctx.counters, self.actor.net.parameters(), cfg.max_grad_norm)
-                with torch.no_grad():
-                    kl = (((ratio - 1) - log_ratio) * valid).sum() / valid.sum()
-                    cf = (((ratio - 1).abs() > cfg.clip) & valid).sum() / valid.sum()
-                stats.append({"pg_loss": loss.item(), "approx_kl": kl.item(), "clipfrac": cf.item()})
-        return {**batch.metrics(), **mean_stats(stats), "items": float(len(items)),
-                "nfe_rollout": float(nfe_rollout), "nfe_update": float(self.actor.nfe - nfe0 - nfe_rollout)}
+        return (items, obs, chain, alive, adv, old), len(items), {"items": float(len(items))}
+
+    def item_loss(self, data, p):
+        cfg = self.cfg
+        items, obs, chain, alive, adv, old = data
+        it, valid = items[p], alive[items[p, 0], items[p, 1]]
+        new = self._logits(it, obs, chain, alive)
+        # clamp before exp: softmax log-probs can move by tens, and the clip caps the gain anyway
+        log_ratio = torch.where(valid, new - old[p], torch.zeros_like(new)).clamp(-10, 10)
+        ratio, a = log_ratio.exp(), adv[it[:, 1]]
+        surr = torch.min(ratio * a, ratio.clamp(1 - cfg.clip, 1 + cfg.clip) * a)
+        loss = -(surr * valid).sum() / valid.sum()
+        with torch.no_grad():
+            kl = (((ratio - 1) - log_ratio) * valid).sum() / valid.sum()
+            cf = (((ratio - 1).abs() > cfg.clip) & valid).sum() / valid.sum()
+        return loss, {"pg_loss": loss.item(), "approx_kl": kl.item(), "clipfrac": cf.item()}

@@ -8,7 +8,7 @@ the chain's log-density is exact:
 step, exp(L_new - L_old), enters PPO's clip; the entropy of every transition (and of x_0), normalized
 the same way, is a bonus. Evaluation runs the noise-free ODE.
 Rollouts store x_0 .. x_K with the last latent clamped to [-1, 1], as the reference: that clamped value
-is executed and scored. Readings and deviations: README, "ReinFlow".
+is executed and scored. Readings and deviations: docs/methods.md, "ReinFlow".
 """
 
 from __future__ import annotations
@@ -17,15 +17,14 @@ import math
 from dataclasses import dataclass
 from typing import Literal
 
-import numpy as np
 import torch
 from torch import nn
 
 from bench.advantage import RunningReturnStd
+from bench.onpolicy import OnPolicyMethod
 from bench.policies.nets import Critic, mlp
-from bench.ppo import clipped_policy_loss, gae_targets, mean_stats, minibatches, normalize, optimizer_step
+from bench.ppo import clipped_policy_loss, minibatches, normalize
 from bench.registry import register_method
-from methods.base import Method
 
 LOG_2PI = math.log(2 * math.pi)
 
@@ -101,11 +100,11 @@ def decayed_max_std(iteration: int, total: int, min_std: float, max_std: float, 
 
 
 @register_method("reinflow")
-class ReinFlow(Method):
+class ReinFlow(OnPolicyMethod):
     Config = ReinFlowConfig
     policy = "flow"
     eval_sampler = "flow-ode"
-    transient = (*Method.transient, "actor_params", "planned_iterations")
+    transient = (*OnPolicyMethod.transient, "actor_params", "planned_iterations")
     presets = {
         # ReinFlow's robomimic state config (transport): task gamma 0.999, narrower noise, target KL 0.01,
         # entropy 0.01, 2 critic warm-up iterations, 50 envs, batch 10,000
@@ -123,13 +122,12 @@ class ReinFlow(Method):
         self.actor_opt = torch.optim.AdamW(self.actor_params, lr=cfg.actor_lr, weight_decay=0.0)
         self.critic_opt = torch.optim.AdamW(self.critic.parameters(), lr=cfg.critic_lr,
                                             weight_decay=cfg.critic_weight_decay)
-        self.collector = ctx.step_collector()
+        self.start_rollouts()
         self.scaler = RunningReturnStd(cfg.n_envs, gamma=cfg.gamma) if cfg.reward_scaling else None
         per_iteration = self.env_steps_per_iteration(cfg, ctx.spec)
         self.planned_iterations = max(1, -(-ctx.budget.env_steps // per_iteration))
         self.max_std = cfg.max_std  # the current upper noise bound (learn_decay moves it)
         self.noise.set_range(cfg.min_std, self.max_std)
-        self.iteration = 0
 
     def load_state_dict(self, state):
         super().load_state_dict(state)
@@ -169,44 +167,37 @@ class ReinFlow(Method):
         return out_chain, raw.clamp(*self.cfg.logprob_clip), raw, ent / denom, torch.stack(stds).mean()
 
     @torch.no_grad()
-    def _rollout_step(self, obs):
+    def rollout_step(self, obs):
         chain, logp, *_ = self.walk(obs)
         return chain[:, -1], {"chain": chain, "logprob": logp}
 
-    def train_iteration(self):
-        cfg = self.cfg
-        batch = self.collector.collect(self._rollout_step, cfg.n_steps)
-        adv, ret, _ = gae_targets(batch, self.critic, cfg.gamma, cfg.gae_lambda, self.scaler)
-        obs, chain = batch.obs.flatten(0, 1), batch.extras["chain"].flatten(0, 1)
-        old_logp, adv, ret = batch.extras["logprob"].flatten(), adv.flatten(), ret.flatten()
-        warmup = self.iteration < cfg.critic_warmup_iters
-        self.iteration += 1
+    def minibatch_indices(self, n):
+        """Minibatches of the rollout's indices repeated repeat_samples times (the reference's
+        `repeat_samples`), each index taken modulo n."""
+        for p in minibatches(n * self.cfg.repeat_samples, self.cfg.batch_size, self.cfg.update_epochs,
+                             self.ctx.generator):
+            yield p % n
 
-        stats = []
-        n = len(obs)
-        for p in minibatches(n * cfg.repeat_samples, cfg.batch_size, cfg.update_epochs, self.ctx.generator):
-            i = p % n
-            v_loss = 0.5 * ((self.critic(obs[i]) - ret[i]) ** 2).mean()
-            if warmup:
-                loss, st = cfg.vf_coef * v_loss, {"pg_loss": 0.0, "approx_kl": 0.0, "clipfrac": 0.0}
-            else:
-                _, new_logp, raw, ent, std = self.walk(obs[i], chain[i])
-                pg, kl, clipfrac = clipped_policy_loss(new_logp, old_logp[i], normalize(adv[i]), cfg.clip)
-                loss = pg - cfg.ent_coef * ent.mean() + cfg.vf_coef * v_loss
-                clamped = ((raw < cfg.logprob_clip[0]) | (raw > cfg.logprob_clip[1])).float().mean()
-                st = {"pg_loss": pg.item(), "approx_kl": kl.item(), "clipfrac": clipfrac.item(),
-                      "entropy": ent.mean().item(), "noise_std": std.item(), "logprob_clamped": clamped.item()}
-            opts = [self.critic_opt] if warmup else [self.actor_opt, self.critic_opt]
-            optimizer_step(loss, opts, self.ctx.counters, self.actor_params, cfg.max_grad_norm)
-            stats.append({**st, "v_loss": v_loss.item()})
-            if cfg.target_kl is not None and st["approx_kl"] > cfg.target_kl:
-                break
-        if cfg.noise_schedule == "learn_decay":  # after the update: the next rollout uses the new bound
+    def policy_loss(self, obs, extras, adv, i):
+        cfg = self.cfg
+        _, new_logp, raw, ent, std = self.walk(obs[i], extras["chain"][i])
+        pg, kl, clipfrac = clipped_policy_loss(new_logp, extras["logprob"][i], normalize(adv[i]), cfg.clip)
+        clamped = ((raw < cfg.logprob_clip[0]) | (raw > cfg.logprob_clip[1])).float().mean()
+        return pg - cfg.ent_coef * ent.mean(), {
+            "pg_loss": pg.item(), "approx_kl": kl.item(), "clipfrac": clipfrac.item(), "entropy": ent.mean().item(),
+            "noise_std": std.item(), "logprob_clamped": clamped.item()}
+
+    def optimizers(self, warmup):
+        return [self.critic_opt] if warmup else [self.actor_opt, self.critic_opt]
+
+    def clip_params(self):
+        return self.actor_params
+
+    def end_iteration(self):
+        """After the update, learn_decay moves the upper noise bound: the next rollout uses it."""
+        cfg = self.cfg
+        if cfg.noise_schedule == "learn_decay":
             self.max_std = decayed_max_std(self.iteration, self.planned_iterations, cfg.min_std, cfg.max_std,
                                            cfg.max_noise_hold_ratio, cfg.max_noise_decay_ratio)
             self.noise.set_range(cfg.min_std, self.max_std)
-        out = {**mean_stats(stats), "max_std": self.max_std}
-        if batch.episode_returns:
-            out.update(train_return=float(np.mean(batch.episode_returns)),
-                       train_success=float(np.mean(batch.episode_successes)))
-        return out
+        return {"max_std": self.max_std}

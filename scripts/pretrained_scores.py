@@ -14,11 +14,11 @@ import torch
 
 from bench.evaluation import Evaluator
 from bench.export import EvalParts, act_with
+from bench.method import EVAL_SAMPLER
 from bench.overrides import trial_config
 from bench.pretrain import pretrain
 from bench.registry import SUITES
 from bench.trial import TrialSpec, pretrain_args
-from methods.base import EVAL_SAMPLER
 
 FAMILIES = {"diffusion": "grpo", "gaussian": "gaussian_ppo"}  # a method of each family with the harness sampler
 OUT = Path(__file__).resolve().parent.parent / "docs" / "pretrained-scores"

@@ -1,7 +1,7 @@
 """`gym`: gymnasium MuJoCo locomotion (v5): hopper, walker2d, halfcheetah, ant.
 
 - 1000-step episodes; `reset_to(env, s)` is `env.reset(seed=s)` (bitwise identical for one seed).
-- Score: return, D4RL-style normalized with the -v2 references of ALGORITHMS.md §8 (v5 envs, so
+- Score: return, D4RL-style normalized with D4RL's -v2 random/expert reference returns (v5 envs, so
   the label is "D4RL-style", not D4RL).
 - Demos: no dataset can be downloaded, so an expert is trained here with stable-baselines3 PPO
   (defaults, seed 0, 1 torch thread). A checkpoint is saved every `ckpt_every` steps and evaluated
@@ -29,8 +29,8 @@ from bench.config import Budget, stable_hash
 from bench.data import Episode, cache_dir, file_sha256
 from bench.progress import note
 from bench.registry import register_suite
-from suites.base import EnvSpec, GymChunkVecEnv, Suite, preserved_global_rng
-from suites.snapshot import gym_mujoco_restore, gym_mujoco_snapshot
+from bench.snapshot import gym_mujoco_restore, gym_mujoco_snapshot
+from bench.suite import EnvSpec, GymChunkVecEnv, Suite, preserved_global_rng
 
 
 @dataclass(frozen=True)
@@ -194,7 +194,7 @@ class GymSuite(Suite):
     eval_rule = ("one 1000-step episode per fixed reset seed; score = D4RL-style normalized return "
                  "(-v2 references, v5 envs)")
     max_eval_envs = 16
-    requires = (("gymnasium", "gymnasium[mujoco]"), ("mujoco", "mujoco"), ("stable_baselines3", "stable-baselines3"))
+    requires = tuple((module, "diffrl-bench[gym]") for module in ("gymnasium", "mujoco", "stable_baselines3"))
 
     def __init__(self):
         self.smoke = False  # set by budget("smoke"): tiny expert, few demos

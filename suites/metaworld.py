@@ -1,6 +1,6 @@
 """`metaworld`: the 50 Meta-World v3 single tasks (MT1), default the MT10 set.
 
-- Observation 39 (goal observable), action 4 in [-1, 1], 500-step episodes (ALGORITHMS.md §8).
+- Observation 39 (goal observable), action 4 in [-1, 1], 500-step episodes.
 - Initial states: state id k -> train task k % 50 of `metaworld.MT1(name, seed=0)`, set with task
   sampling on reset switched off (bitwise identical across envs and processes). Fresh resets draw
   ids from the vector env's RNG, so every episode starts in one of the benchmark's 50 MT1 states.
@@ -21,8 +21,8 @@ import numpy as np
 from bench.config import Budget
 from bench.data import Episode
 from bench.registry import register_suite
-from suites.base import EnvSpec, GymChunkVecEnv, Suite, preserved_global_rng
-from suites.snapshot import gym_mujoco_restore, gym_mujoco_snapshot
+from bench.snapshot import gym_mujoco_restore, gym_mujoco_snapshot
+from bench.suite import EnvSpec, GymChunkVecEnv, Suite, preserved_global_rng
 
 TASKS = (
     "assembly-v3", "basketball-v3", "bin-picking-v3", "box-close-v3", "button-press-topdown-v3",
@@ -111,7 +111,7 @@ class MetaWorldSuite(Suite):
                  "success = info['success'] at any step")
     max_eval_envs = 10
     video_camera = ("corner2", True)  # Meta-World's cameras render upside down
-    requires = (("metaworld", "metaworld==3.1.1"),)
+    requires = (("metaworld", "diffrl-bench[metaworld]"),)
 
     def spec(self, task):
         # Observations are positions in metres, quaternions and gripper openings: [-1, 1] is the

@@ -26,8 +26,8 @@ import numpy as np
 from bench.config import Budget
 from bench.data import Episode
 from bench.registry import register_suite
-from suites.base import EnvSpec, GymChunkVecEnv, Suite, preserved_global_rng
-from suites.snapshot import mj_restore, mj_state, object_state, restore_object
+from bench.snapshot import mj_restore, mj_state, object_state, restore_object
+from bench.suite import EnvSpec, GymChunkVecEnv, Suite, preserved_global_rng
 
 # task: (observation dim, horizon)
 TASKS = {"Lift": (60, 100), "Stack": (73, 200), "PickPlaceCan": (64, 200)}
@@ -167,7 +167,7 @@ class RobosuiteSuite(Suite):
     eval_rule = ("one episode per fixed state id (Lift 100, Stack/PickPlaceCan 200 steps); "
                  "success = env._check_success() at any step")
     max_eval_envs = 8
-    requires = (("robosuite", "robosuite==1.5.2"),)
+    requires = (("robosuite", "diffrl-bench[robosuite]"),)
 
     def spec(self, task):
         obs_dim, horizon = TASKS[task]

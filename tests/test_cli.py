@@ -327,3 +327,22 @@ def test_eta_counts_pretraining_still_to_build_and_learns_from_finished_work(tmp
     prog.t0, prog.finished = time.time() - 140.0, ["a"]
     assert prog.eta() == pytest.approx(60 * 2 / 2, rel=0.01)
     assert Progress(2, t0=time.time() - 10.0, finished=["a"]).eta() == pytest.approx(10.0, rel=0.05)
+
+
+@pytest.mark.parametrize("suite_name", ["gym", "metaworld", "robosuite"])
+def test_a_missing_simulator_names_its_extra_and_every_extra_exists(suite_name, capfd, tmp_path, monkeypatch):
+    import tomllib
+
+    extras = tomllib.loads((Path(__file__).parents[1] / "pyproject.toml").read_text())["project"][
+        "optional-dependencies"]
+    suite = SUITES.get(suite_name)
+    for _, requirement in suite.requires:
+        extra = requirement.partition("[")[2].rstrip("]")
+        assert requirement.startswith("diffrl-bench[") and extra in extras, requirement
+        assert extra in extras["all"][0].partition("[")[2].rstrip("]").split(",")
+    module = suite.requires[0][0]
+    monkeypatch.setitem(sys.modules, module, None)  # import of it raises ImportError, as when not installed
+    rc, _, err = cli(capfd, "run", "--suite", suite_name, "--methods", "grpo", "--budget", "smoke",
+                     "--results", tmp_path / "r")
+    assert_user_error(rc, err, module, f"diffrl-bench[{suite.requires[0][1].partition('[')[2]}")
+    assert not (tmp_path / "r" / RESULTS_FILE).exists()

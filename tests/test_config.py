@@ -197,6 +197,7 @@ class FakeCfg:
 class FakeMethod:
     name = "fake"
     Config = FakeCfg
+    rollout_fields = ("n_envs", "update_epochs", "batch_size")  # batch_size is declared but the budget lacks it
     presets = {"fam": {"b": 2, "c": 2, "n_envs": 2}, "fakesuite": {"c": 3},
                "init:scratch": {"update_epochs": 5, "clip": 0.5}}
 

@@ -167,7 +167,7 @@ def test_ncdpo_recomputed_chain_reproduces_executed_actions():
         executed = []
 
         def policy_fn(obs):
-            chunks, extras = method._rollout_step(obs)
+            chunks, extras = method.rollout_step(obs)
             executed.append(chunks.clone())
             return chunks, extras
 

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import torch
 
-from suites.base import ChunkStep, ChunkVecEnv, GymChunkVecEnv, ObsHistory, state_from_tensors, state_to_tensors
+from bench.suite import ChunkStep, ChunkVecEnv, GymChunkVecEnv, ObsHistory, state_from_tensors, state_to_tensors
 from suites.toy import ToySuite
 from tests.test_suites_real import _suite as _real_suite
 
@@ -142,7 +142,7 @@ class _Node:
 
 
 def test_object_state_roundtrip_keeps_views_and_types():
-    from suites.snapshot import object_state, restore_object
+    from bench.snapshot import object_state, restore_object
 
     buf_a, buf_b = np.arange(4.0), np.zeros(4)
     a, b = _Node(buf_a, _Node(np.ones(3))), _Node(buf_b, _Node(np.ones(3)))

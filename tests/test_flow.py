@@ -112,7 +112,7 @@ def test_reinflow_chain_logprob_is_the_closed_form_gaussian_and_rescores_exactly
 def test_reinflow_ratio_is_one_at_theta_old_through_the_rollout_path():
     method, ctx = _reinflow()
     try:
-        batch = method.collector.collect(method._rollout_step, 4)
+        batch = method.collector.collect(method.rollout_step, 4)
         obs, chain = batch.obs.flatten(0, 1), batch.extras["chain"].flatten(0, 1)
         with torch.no_grad():
             new = method.walk(obs, chain)[1]
@@ -155,7 +155,7 @@ def test_fpo_estimator_is_one_at_theta_old_and_its_gradient_is_the_cfm_gradient(
     try:
         obs = torch.randn(12, ctx.spec.obs_dim)
         with torch.no_grad():
-            _, ex = method._rollout_step(obs)
+            _, ex = method.rollout_step(obs)
         new = method.cfm(obs, ex["actions"], ex["t"], ex["eps"])
         log_ratio = fpo_ratio(new, ex["cfm_old"], mode)
         assert torch.equal(log_ratio.exp(), torch.ones_like(log_ratio))  # the stored draws: exactly 1
@@ -180,7 +180,7 @@ def test_fpo_step_with_positive_advantage_lowers_that_samples_cfm_loss():
     try:
         obs = torch.randn(1, ctx.spec.obs_dim)
         with torch.no_grad():
-            _, ex = method._rollout_step(obs)
+            _, ex = method.rollout_step(obs)
         opt = torch.optim.SGD(method.actor.net.parameters(), lr=1e-2)
         for sign in (1.0, -1.0):
             before = method.cfm(obs, ex["actions"], ex["t"], ex["eps"]).mean().item()

@@ -6,8 +6,8 @@ import torch
 
 from bench.data import Episode, chunk_dataset
 from bench.policies.nets import ACTIVATIONS, DenoiserUNet1D, mlp
+from bench.suite import ObsHistory
 from bench.trial import TrialSpec, build_method, run_trial
-from suites.base import ObsHistory
 from suites.toy import ToySuite
 
 

@@ -15,8 +15,8 @@ from bench.config import BUDGETS
 from bench.data import Normalizer
 from bench.groups import budget_plan
 from bench.rollout import StepCollector, evaluate
+from bench.suite import ChunkStep, ChunkVecEnv, EnvSpec, GymChunkVecEnv
 from bench.trial import TIMING_COLUMNS, TrialSpec, checkpoint_path, config_hash, run_trial
-from suites.base import ChunkStep, ChunkVecEnv, EnvSpec, GymChunkVecEnv
 
 
 def _without_timing(records):

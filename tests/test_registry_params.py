@@ -16,8 +16,8 @@ from bench.errors import UserError
 from bench.overrides import config_hash, policy_settings
 from bench.pretrain import FAMILIES
 from bench.registry import METHODS, SUITES
+from bench.suite import EnvSpec, Suite
 from bench.trial import TIMING_COLUMNS, TrialSpec, build_method, run_trial
-from suites.base import EnvSpec, Suite
 
 METHOD_NAMES = METHODS.names()
 SUITE_NAMES = SUITES.names()
@@ -158,6 +158,8 @@ def test_method_declares_contract(method):
         unknown = set(preset) - names
         assert not unknown, f"preset {key!r} sets unknown fields {unknown}"
     stable_hash(cfg)  # JSON-able
+    missing = set(cls.rollout_fields) - names
+    assert not missing, f"declared rollout fields {missing} are not config fields"
 
 
 # ---------------------------------------------------------------------------------------------

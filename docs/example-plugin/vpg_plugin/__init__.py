@@ -1,0 +1,1 @@
+"""An example outside package for diffrl-bench (docs/plugins.md)."""
