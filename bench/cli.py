@@ -117,12 +117,12 @@ def cmd_list(args) -> None:
                 m: min(schedule(eff.env_steps, METHODS.get(m).env_steps_per_iteration(
                     resolve_config(METHODS.get(m), s, eff, {}), s.spec(t)), eff.eval_every)[0] for t in s.tasks)
                 for m in METHODS.names()}
-        suites[n] = {"tasks": list(s.tasks), "default_tasks": list(s.default_tasks), "family": s.family,
+        suites[n] = {"tasks": list(s.tasks), "default_tasks": list(s.default_tasks), "preset_family": s.preset_family,
                      "budgets": budgets_here, "iterations": iterations}
     methods = {}
     for n in METHODS.names():
         m = METHODS.get(n)
-        methods[n] = {"policy": m.policy, "eval_sampler": m.eval_sampler, "config": asdict(m.Config()),
+        methods[n] = {"policy_family": m.policy_family, "eval_sampler": m.eval_sampler, "config": asdict(m.Config()),
                       "presets": m.presets, "group_resets": m.needs_group_resets}
     budgets = {n: asdict(b) for n, b in BUDGETS.items()}
     if args.json:
@@ -133,7 +133,7 @@ def cmd_list(args) -> None:
         print(f"  {n:10s} tasks: {', '.join(s['tasks'])}\n  {'':10s} default: {', '.join(s['default_tasks'])}")
     print("methods:")
     for n, m in methods.items():
-        print(f"  {n:14s} policy: {m['policy']:9s} evaluated with: {m['eval_sampler']}")
+        print(f"  {n:14s} policy: {m['policy_family']:9s} evaluated with: {m['eval_sampler']}")
     print("budgets:")
     for n, b in budgets.items():
         print(f"  {n:9s} env_steps {b['env_steps']:>10,}  eval every {b['eval_every']:,}  seeds {b['seeds']}")

@@ -16,23 +16,23 @@ from bench.seeding import derive_seed
 from bench.suite import ObsHistory
 
 
-def wrap_env(env, raw_spec):
+def wrap_env(env, env_spec):
     """Apply the trial's chunk override and, for To > 1, observation history to a suite's env."""
-    env.spec = raw_spec  # act_steps may be overridden (ChunkConfig); obs_dim stays the env's own
-    return ObsHistory(env, raw_spec) if raw_spec.cond_steps > 1 else env
+    env.spec = env_spec  # act_steps may be overridden (ChunkConfig); obs_dim stays the env's own
+    return ObsHistory(env, env_spec) if env_spec.cond_steps > 1 else env
 
 
 class Evaluator:
     """Evaluation of one (suite, task, seed): its env, state ids and common-random-number generator.
-    raw_spec: the env's spec with the trial's chunk settings (observation history is applied here)."""
+    env_spec: the env's spec with the trial's chunk settings (observation history is applied here)."""
 
-    def __init__(self, suite, task: str, raw_spec, episodes: int, seed: int):
+    def __init__(self, suite, task: str, env_spec, episodes: int, seed: int):
         n_envs = min(episodes, getattr(suite, "max_eval_envs", 64))
-        self.env = wrap_env(suite.make_env(task, n_envs, derive_seed(suite.name, task, "eval-env")), raw_spec)
+        self.env = wrap_env(suite.make_env(task, n_envs, derive_seed(suite.name, task, "eval-env")), env_spec)
         self.state_ids = derive_seed(suite.name, task, "eval") + np.arange(episodes)
         self.noise_seed = derive_seed(suite.name, task, seed, "eval-noise")
         self.generator = torch.Generator()
-        self.end_on_success = raw_spec.score == "success"
+        self.end_on_success = env_spec.score == "success"
 
     def run(self, normalizer: Normalizer, act: Callable[[torch.Tensor], torch.Tensor]
             ) -> tuple[np.ndarray, np.ndarray, int]:
@@ -59,7 +59,7 @@ def _target(path, suite_name: str | None, task: str | None, seed: int | None) ->
     task = task or prov["task"]
     suite.resolve_tasks(task)
     suite.check_available()
-    own, raw = suite.spec(task), policy.raw_spec
+    own, raw = suite.spec(task), policy.env_spec
     if (own.obs_dim, own.act_dim) != (raw.obs_dim, raw.act_dim):
         raise UserError(f"the policy in {path} acts on {raw.obs_dim}-d observations and {raw.act_dim}-d actions; "
                         f"{suite.name}/{task} has {own.obs_dim} and {own.act_dim}")
@@ -77,7 +77,7 @@ def evaluate_policy(path, suite_name: str | None = None, task: str | None = None
     prov = policy.provenance
     final = prov.get("final_evaluation", {})
     episodes = episodes or int(final.get("eval_episodes") or suite.budget(get_budget("quick")).eval_episodes)
-    ev = Evaluator(suite, task, policy.raw_spec, episodes, seed)
+    ev = Evaluator(suite, task, policy.env_spec, episodes, seed)
     policy.generator = ev.generator
     try:
         rets, succ, steps = ev.run(policy.normalizer, policy.act_chunk)

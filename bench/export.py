@@ -56,15 +56,16 @@ def _typed(cls, d: dict[str, Any]):
                   if f.name in d})
 
 
-def policy_blob(family: str, policy, normalizer: Normalizer, parts: EvalParts, spec, raw_spec, deterministic: bool,
-                provenance: dict[str, Any]) -> dict[str, Any]:
-    """spec: the policy-facing EnvSpec (observation history stacked), raw_spec: the env's own."""
+def policy_blob(family: str, policy, normalizer: Normalizer, parts: EvalParts, policy_spec, env_spec,
+                deterministic: bool, provenance: dict[str, Any]) -> dict[str, Any]:
+    """policy_spec: the policy-facing EnvSpec (observation history stacked), env_spec: the env's own (stored
+    under the key "raw_spec" of format 1)."""
     return {"format": FORMAT, "family": family, "config": asdict(policy.cfg),
-            "dims": [spec.obs_dim, spec.act_dim, spec.horizon_steps, spec.act_steps],
+            "dims": [policy_spec.obs_dim, policy_spec.act_dim, policy_spec.horizon_steps, policy_spec.act_steps],
             "weights": policy.state_dict(), "normalizer": normalizer.state_dict(),
             "sampler": None if parts.sampler is None else asdict(parts.sampler),
             "frozen": None if parts.frozen is None else parts.frozen.state_dict(), "n_frozen": parts.n_frozen,
-            "deterministic": deterministic, "raw_spec": asdict(raw_spec), "provenance": provenance}
+            "deterministic": deterministic, "raw_spec": asdict(env_spec), "provenance": provenance}
 
 
 def content_hash(blob: Any) -> str:
@@ -142,7 +143,7 @@ class LoadedPolicy:
         self.blob, self.family = blob, blob["family"]
         self.provenance = dict(blob["provenance"])
         raw = {k: tuple(v) if isinstance(v, list) else v for k, v in blob["raw_spec"].items()}
-        self.raw_spec = EnvSpec(**raw)
+        self.env_spec = EnvSpec(**raw)
         cfg = _typed(FAMILIES[self.family][0], blob["config"])
         settings = PolicySettings(**{self.family: cfg})
         obs_dim, act_dim, horizon, act_steps = blob["dims"]
@@ -186,7 +187,7 @@ class LoadedPolicy:
         obs = np.asarray(obs, dtype=np.float64)
         single = obs.ndim == 1
         obs = obs[None] if single else obs
-        B, To = len(obs), self.raw_spec.cond_steps
+        B, To = len(obs), self.env_spec.cond_steps
         fresh = len(self._hist) != B
         if fresh:  # an episode starts with To copies of its first observation (as ObsHistory)
             self._hist = [deque([o] * To, maxlen=To) for o in obs]
@@ -200,7 +201,7 @@ class LoadedPolicy:
         if need:
             stacked = np.stack([np.concatenate(list(self._hist[i])) for i in need])
             norm = self.normalizer.obs(torch.as_tensor(stacked, dtype=torch.float32))
-            chunk = self.normalizer.unact(self.act_chunk(norm)[:, : self.raw_spec.act_steps]).double().numpy()
+            chunk = self.normalizer.unact(self.act_chunk(norm)[:, : self.env_spec.act_steps]).double().numpy()
             for i, c in zip(need, chunk):
                 self._queue[i].extend(c)
         out = np.stack([q.popleft() for q in self._queue])

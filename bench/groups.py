@@ -66,12 +66,12 @@ def group_rollout(ctx, policy_fn: PolicyFn, n_groups: int, group_size: int, iter
         raise ValueError(f"env has {ctx.env.num_envs} sub-envs, expected n_groups x group_size = "
                          f"{n_groups * group_size}")
     ids = ctx.next_group_states(n_groups, group_size, iteration)
-    n_active, max_chunk_steps = budget_plan(ctx.steps_left(), n_groups, group_size, ctx.spec.max_episode_steps,
-                                            ctx.spec.act_steps)
+    n_active, max_chunk_steps = budget_plan(ctx.steps_left(), n_groups, group_size, ctx.policy_spec.max_episode_steps,
+                                            ctx.policy_spec.act_steps)
     active = np.arange(n_groups * group_size) < n_active * group_size
     eps = collect_episodes(ctx.env, ctx.normalizer, policy_fn, ids, ctx.counters, active=active,
                            max_chunk_steps=max_chunk_steps)
-    rule = score_rule if score_rule != "auto" else ctx.spec.score
+    rule = score_rule if score_rule != "auto" else ctx.policy_spec.score
     scores = episode_scores(eps.returns, eps.successes, rule).reshape(n_groups, group_size)[:n_active]
     adv, degenerate = group_advantages(scores, adv_mode, quasi_p, adv_clip)
     pad = n_groups - n_active  # groups the budget left out: no episodes, no signal

@@ -3,7 +3,7 @@
     @register_method("my_method")
     class MyMethod(Method):
         Config = MyConfig           # dataclass of hyperparameters, reference defaults documented
-        policy = "diffusion"        # which pretrained family it fine-tunes: diffusion | gaussian | flow
+        policy_family = "diffusion" # which pretrained family it fine-tunes: diffusion | gaussian | flow
         presets = {"locomotion": {...}, "manipulation": {...}}   # per suite family or suite name
         def __init__(self, cfg, ctx): ...
         def train_iteration(self) -> dict[str, float]: ...       # collect + update, scalar metrics
@@ -39,7 +39,7 @@ class TrialContext:
 
     suite: Any
     task: str
-    spec: EnvSpec
+    policy_spec: EnvSpec  # what the policy sees: the env's spec with the observation history stacked (To x obs)
     budget: Budget
     seed: int
     env: ChunkVecEnv  # training env with Method.n_envs(cfg) sub-envs
@@ -50,7 +50,7 @@ class TrialContext:
     group_state_seed: int  # base for the state ids of group rollouts
     pretrained: bool = True
     env_seed: int = 0
-    raw_spec: EnvSpec | None = None  # the suite env's own spec (spec above is policy-facing: To stacked)
+    env_spec: EnvSpec | None = None  # the env's own spec (with the trial's chunk settings)
     collectors: list[StepCollector] = field(default_factory=list)
     pretrain_seed: int = 0  # the seed behaviour cloning split and fitted the demos with
     pretrain_holdout: float = 0.1  # fraction of demo episodes behaviour cloning held out
@@ -100,7 +100,7 @@ class TrialContext:
 class Method(ABC):
     name: ClassVar[str]
     Config: ClassVar[type]
-    policy: ClassVar[str] = "diffusion"
+    policy_family: ClassVar[str] = "diffusion"  # the pretrained family it fine-tunes (ctx.policy is the network)
     presets: ClassVar[dict[str, dict[str, Any]]] = {}
     needs_group_resets: ClassVar[bool] = False
     # the sampler the harness evaluates this method's policy with (recorded in every row, `bench list`)
@@ -114,6 +114,9 @@ class Method(ABC):
     # the config fields a budget's rollout size sets (Budget.rollout, Suite.budget_overrides): declared, not
     # matched by name; n_envs is also what the harness builds the training env with (n_envs(cfg))
     rollout_fields: ClassVar[tuple[str, ...]] = ("n_envs", "n_steps", "batch_size", "update_epochs")
+    # config fields renamed after results were published: {new name: old name}. Config hashes (trial ids)
+    # use the old names, so the trials already in results tables keep their ids.
+    hash_aliases: ClassVar[dict[str, str]] = {}
 
     def __init__(self, cfg: Any, ctx: TrialContext):
         self.cfg, self.ctx = cfg, ctx
@@ -149,7 +152,7 @@ class Method(ABC):
     def eval_parts(self) -> EvalParts:
         """What `act` evaluates with (and what an exported policy keeps): the diffusion sampler, plus
         any frozen network that runs the first denoising steps."""
-        return EvalParts(self.eval_sampler_config() if self.policy == "diffusion" else None)
+        return EvalParts(self.eval_sampler_config() if self.policy_family == "diffusion" else None)
 
     def eval_sampler_config(self) -> SamplerConfig:
         """The diffusion sampler `act` evaluates with (named by `eval_sampler`); methods that fine-tune
@@ -159,10 +162,10 @@ class Method(ABC):
     def state_dict(self) -> dict[str, Any]:
         """Everything needed to resume fine-tuning, collected generically: every attribute that has
         a state_dict() (networks, optimizers, reward scalers), plus plain numbers and tensors
-        (iteration counters). Configs, the context and collectors are rebuilt, not saved."""
+        (iteration counters). Configs, the context and the `transient` attributes are rebuilt, not saved."""
         out: dict[str, Any] = {"policy": self.ctx.policy.state_dict()}
         for k, v in vars(self).items():
-            if k in ("ctx", "cfg") or v is self.ctx.policy:
+            if k in ("ctx", "cfg") or k in self.transient or v is self.ctx.policy:
                 continue
             if hasattr(v, "state_dict") and hasattr(v, "load_state_dict"):
                 out[k] = v.state_dict()
@@ -199,5 +202,5 @@ class GroupMethod(Method):
 
     def planned_iterations(self) -> int:
         """Iterations the budget allows if every episode runs to its time limit (a lower bound)."""
-        per_iteration = self.env_steps_per_iteration(self.cfg, self.ctx.spec)
+        per_iteration = self.env_steps_per_iteration(self.cfg, self.ctx.policy_spec)
         return max(1, -(-self.ctx.budget.env_steps // per_iteration))

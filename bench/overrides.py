@@ -40,11 +40,11 @@ def resolve_budget(suite, name: str, overrides: dict[str, str]) -> Budget:
 
 
 def resolve_config(method_cls, suite, budget: Budget, overrides: dict[str, str], strict: bool = False):
-    """defaults -> preset[suite family] -> preset[suite name] -> budget rollout size -> preset[init:*]
+    """defaults -> preset[suite preset family] -> preset[suite name] -> budget rollout size -> preset[init:*]
     -> user overrides. Unprefixed overrides apply only to methods that have the field."""
     cfg = method_cls.Config()
     names = {f.name for f in fields(cfg)}
-    for key in (suite.family, suite.name):
+    for key in (suite.preset_family, suite.name):
         cfg = apply_overrides(cfg, method_cls.presets.get(key, {}))
     cfg = apply_overrides(cfg, {k: v for k, v in budget.rollout.items() if k in method_cls.rollout_fields})
     user = {k: v for k, v in overrides.items() if strict or k in names}
@@ -73,8 +73,11 @@ def trial_config(spec: TrialSpec):
 
 def config_hash(spec: TrialSpec) -> str:
     suite, method_cls, budget, cfg, settings = trial_config(spec)
-    return stable_hash({"method": asdict(cfg), "policy": settings.as_key(method_cls.policy), "budget": asdict(budget),
-                        "spec": asdict(settings.chunk.apply(suite.spec(spec.task)))})
+    fields_ = asdict(cfg)
+    for new, old in method_cls.hash_aliases.items():
+        fields_[old] = fields_.pop(new)
+    return stable_hash({"method": fields_, "policy": settings.as_key(method_cls.policy_family),
+                        "budget": asdict(budget), "spec": asdict(settings.chunk.apply(suite.spec(spec.task)))})
 
 
 def validate_spec(spec: TrialSpec) -> None:

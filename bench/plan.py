@@ -74,7 +74,7 @@ def measured_costs(dirs: list[Path]) -> MeasuredCosts:
             if r.wall_s - built > 0:
                 rates.setdefault((r.suite, r.method), []).append(float(r.env_steps) / (r.wall_s - built))
             if built > 0 and r.method in METHODS.names():
-                builds.setdefault((r.suite, METHODS.get(r.method).policy), []).append(built)
+                builds.setdefault((r.suite, METHODS.get(r.method).policy_family), []).append(built)
     return MeasuredCosts({k: float(np.median(v)) for k, v in rates.items()},
                          {k: float(np.median(v)) for k, v in builds.items()})
 

@@ -253,7 +253,7 @@ class Suite(ABC):
     name: ClassVar[str]
     tasks: ClassVar[tuple[str, ...]]
     default_tasks: ClassVar[tuple[str, ...]]
-    family: ClassVar[str] = "toy"  # selects method presets: toy | locomotion | manipulation
+    preset_family: ClassVar[str] = "toy"  # selects method presets: toy | locomotion | manipulation
     eval_rule: ClassVar[str] = ""  # one line stating the evaluation protocol, written into results
     requires: ClassVar[tuple[tuple[str, str], ...]] = ()  # (module to import, pip requirement) pairs
     task_groups: ClassVar[dict[str, tuple[str, ...]]] = {}  # names --tasks accepts for several tasks

@@ -88,36 +88,36 @@ def pretrain_args(spec: TrialSpec, device: str = "cpu") -> tuple:
     """The arguments of `bench.pretrain.pretrain` (and `pretrained_entry`) for this trial's shared
     pretrained policy: (suite, task, policy-facing spec, family, settings, steps, demos, seed, device)."""
     suite, method_cls, budget, _, settings = trial_config(spec)
-    env_spec = stacked_spec(settings.chunk.apply(suite.spec(spec.task)))
-    return (suite, spec.task, env_spec, method_cls.policy, settings, budget.pretrain_steps, budget.demo_episodes,
-            derive_seed(spec.suite, spec.task, spec.seed, "pretrain"), device)
+    policy_spec = stacked_spec(settings.chunk.apply(suite.spec(spec.task)))
+    return (suite, spec.task, policy_spec, method_cls.policy_family, settings, budget.pretrain_steps,
+            budget.demo_episodes, derive_seed(spec.suite, spec.task, spec.seed, "pretrain"), device)
 
 
 def _build(spec: TrialSpec):
     torch.set_num_threads(spec.threads)
     device = resolve_device(spec.device)
     suite, method_cls, budget, cfg, settings = trial_config(spec)
-    raw_spec = settings.chunk.apply(suite.spec(spec.task))
-    env_spec = stacked_spec(raw_spec)  # what the policy sees
+    env_spec = settings.chunk.apply(suite.spec(spec.task))
+    policy_spec = stacked_spec(env_spec)  # what the policy sees
     gen = seed_everything(derive_seed(spec.suite, spec.task, spec.method, spec.seed, "torch"))
 
     from_scratch = getattr(cfg, "init", "pretrained") == "scratch"
     if from_scratch:
-        policy = build_policy(method_cls.policy, settings, env_spec)
+        policy = build_policy(method_cls.policy_family, settings, policy_spec)
         # raw observations, as a standard PPO: dividing gym's by the fixed obs box (10) kept PPO from
         # scratch at a third of SB3's Hopper return (docs/ppo-scratch-vs-sb3.md)
-        d = env_spec.obs_dim
-        normalizer = Normalizer.from_bounds((-1.0,) * d, (1.0,) * d, env_spec.act_dim)
+        d = policy_spec.obs_dim
+        normalizer = Normalizer.from_bounds((-1.0,) * d, (1.0,) * d, policy_spec.act_dim)
         pre_info, pretrain_s = {"init": "scratch", "observations": "raw"}, 0.0
     else:
         policy, normalizer, pre_info, pretrain_s = pretrain(*pretrain_args(spec, device))
     counters = Counters()
     env = suite.make_env(spec.task, method_cls.n_envs(cfg), derive_seed(spec.suite, spec.task, spec.seed, "env"))
-    env = wrap_env(env, raw_spec)
-    ctx = TrialContext(suite, spec.task, env_spec, budget, spec.seed, env, normalizer, policy, gen, counters,
+    env = wrap_env(env, env_spec)
+    ctx = TrialContext(suite, spec.task, policy_spec, budget, spec.seed, env, normalizer, policy, gen, counters,
                        derive_seed(spec.suite, spec.task, spec.seed, "groups"), not from_scratch,
                        env_seed=derive_seed(spec.suite, spec.task, spec.seed, "env"))
-    ctx.raw_spec = raw_spec
+    ctx.env_spec = env_spec
     ctx.pretrain_seed = derive_seed(spec.suite, spec.task, spec.seed, "pretrain")
     ctx.pretrain_holdout = settings.pretrain.holdout
     policy.to_device(device)  # before the method copies it (frozen copies land on the device too)
@@ -136,9 +136,9 @@ def build_method(spec: TrialSpec):
 def _run(spec: TrialSpec, t0: float):
     chash = config_hash(spec)
     method, ctx, cfg, settings, pre_info, pretrain_s = _build(spec)
-    suite, env_spec, budget = ctx.suite, ctx.spec, ctx.budget
+    suite, policy_spec, budget = ctx.suite, ctx.policy_spec, ctx.budget
     policy, normalizer, counters, env = ctx.policy, ctx.normalizer, ctx.counters, ctx.env
-    evaluator = Evaluator(suite, spec.task, ctx.raw_spec, budget.eval_episodes, spec.seed)
+    evaluator = Evaluator(suite, spec.task, ctx.env_spec, budget.eval_episodes, spec.seed)
     records: list[dict[str, Any]] = []
     curve: list[dict[str, Any]] = []  # one row per iteration (bench.curves)
     nfe_eval = 0
@@ -151,7 +151,7 @@ def _run(spec: TrialSpec, t0: float):
         # sampling noise
         te = time.perf_counter()
         rets, succ, eval_steps = evaluator.run(
-            normalizer, lambda o: method.act(o, env_spec.eval_deterministic, evaluator.generator))
+            normalizer, lambda o: method.act(o, policy_spec.eval_deterministic, evaluator.generator))
         nfe_eval += policy.nfe - nfe_before
         norm = suite.normalized_score(spec.task, rets, succ)
         records.append({
@@ -169,9 +169,9 @@ def _run(spec: TrialSpec, t0: float):
     files = {}
     if spec.export_dir and "cache_key" in pre_info:  # before a checkpoint replaces the pretrained weights
         # the shared checkpoint, with the harness's own evaluation sampler (not the method's)
-        harness_parts = EvalParts(EVAL_SAMPLER if method.policy == "diffusion" else None)
-        files["pretrained_policy_file"] = export(spec, ctx, f"pretrained-{method.policy}-{pre_info['cache_key']}",
-                                                 method.policy, harness_parts,
+        harness_parts = EvalParts(EVAL_SAMPLER if method.policy_family == "diffusion" else None)
+        stem = f"pretrained-{method.policy_family}-{pre_info['cache_key']}"
+        files["pretrained_policy_file"] = export(spec, ctx, stem, method.policy_family, harness_parts,
                                                  {"suite": spec.suite, "task": spec.task, "seed": spec.seed,
                                                   "pretrain": pre_info})
     ckpt = checkpoint_path(spec, chash)
@@ -212,13 +212,13 @@ def _run(spec: TrialSpec, t0: float):
     if spec.export_dir:
         final = {k: records[-1][k] for k in ("env_steps", "normalized_score", "success_rate", "return_mean",
                                              "eval_episodes")}
-        files["policy_file"] = export(spec, ctx, run_name(tid), method.policy, method.eval_parts(),
+        files["policy_file"] = export(spec, ctx, run_name(tid), method.policy_family, method.eval_parts(),
                                       {"trial_id": tid, "suite": spec.suite, "task": spec.task, "method": spec.method,
                                        "seed": spec.seed, "budget": spec.budget, "config_hash": chash,
                                        "eval_sampler": method.eval_sampler, "final_evaluation": final})
     for r in records:  # a resumed trial's build time is its first process's
         r["pretrain_s"] = records[0]["pretrain_s"]
-    meta = {"config_hash": chash, "config": asdict(cfg), "policy_settings": settings.as_key(method.policy),
+    meta = {"config_hash": chash, "config": asdict(cfg), "policy_settings": settings.as_key(method.policy_family),
             "pretrain": pre_info, "eval_rule": suite.eval_rule, "budget_spec": asdict(budget),
             "resume_exact": resume_exact, **files}
     return records, meta, (None if saved is None else saved["counters"]["env_steps"]), curve
@@ -226,8 +226,8 @@ def _run(spec: TrialSpec, t0: float):
 
 def export(spec: TrialSpec, ctx, stem: str, family: str, parts, provenance: dict[str, Any]) -> str:
     """The trial's policy as it is now, exported under spec.export_dir -> its path relative to the results."""
-    blob = policy_blob(family, ctx.policy, ctx.normalizer, parts, ctx.spec, ctx.raw_spec, ctx.spec.eval_deterministic,
-                       provenance)
+    blob = policy_blob(family, ctx.policy, ctx.normalizer, parts, ctx.policy_spec, ctx.env_spec,
+                       ctx.policy_spec.eval_deterministic, provenance)
     return f"{Path(spec.export_dir).name}/{save_blob(Path(spec.export_dir), stem, blob)}"
 
 

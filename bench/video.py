@@ -73,7 +73,7 @@ def record(policy, suite, task: str, state_ids: np.ndarray, out_dir: Path, seed:
     from bench.suite import ObsHistory
 
     out_dir.mkdir(parents=True, exist_ok=True)
-    env = wrap_env(suite.make_env(task, 1, derive_seed(suite.name, task, "video-env")), policy.raw_spec)
+    env = wrap_env(suite.make_env(task, 1, derive_seed(suite.name, task, "video-env")), policy.env_spec)
     base = env.env if isinstance(env, ObsHistory) else env
     if not hasattr(base, "envs"):
         raise UserError(f"suite {suite.name!r} does not expose its simulators; no video")
@@ -81,7 +81,7 @@ def record(policy, suite, task: str, state_ids: np.ndarray, out_dir: Path, seed:
     renderer = mujoco.Renderer(model, *SIZE)
     cam, flip = camera(model, suite)
     policy.seed(derive_seed(suite.name, task, seed, "video-noise"))
-    end_on_success, act_steps = policy.raw_spec.score == "success", policy.raw_spec.act_steps
+    end_on_success, act_steps = policy.env_spec.score == "success", policy.env_spec.act_steps
     paths = []
     try:
         for k, sid in enumerate(state_ids):

@@ -7,14 +7,14 @@ initial-state group (`adv_norm = "group"`) or over the whole batch (`"batch"`, D
 form), and is broadcast to every env step and every denoising step of the episode.
 
 `penalty_mode = "additive"` (default, our reading of the authors' code):
-    loss = mean_pairs PG(alpha * A) + beta * DiffusionPolicy.bc_loss(demo batch)
+    loss = mean_pairs PG(alpha * A) + demo_coef * DiffusionPolicy.bc_loss(demo batch)
 where PG is PPO clip on r = exp(logp_theta - logp_old) (`pg = "ppo"`) or REINFORCE -A logp_theta
 (`pg = "reinforce"`), over (env step, denoising step) pairs, and the demo term is exactly the
 pretraining loss: MSE(eps, eps_theta(sqrt(ab_k) a0 + sqrt(1 - ab_k) eps, k, s)), k uniform, on a fresh
 random batch of demo chunks (chunked with the policy's horizon, normalized with the trial's
-normalizer) per minibatch. beta = 0 is plain DDPO.
+normalizer) per minibatch. demo_coef is the paper's beta; 0 is plain DDPO.
 `penalty_mode = "reward_shaping"` (the paper's description): no demo term; the log-prob of the pair
-(sample, step j at timestep k) is weighted by w = alpha * A - beta * pen, where, without gradient,
+(sample, step j at timestep k) is weighted by w = alpha * A - demo_coef * pen, where, without gradient,
 eps~ ~ N(0, I), a~^k = sqrt(ab_k) a^0 + sqrt(1 - ab_k) eps~ re-noises the policy's own executed chunk a^0
 and pen = mean over the chunk's elements of (eps~ - eps_theta(a~^k, k, s))^2 (the per-sample
 denoising loss; a squared norm, averaged over elements so that it has bc_loss's scale). Fresh eps~ per
@@ -50,7 +50,7 @@ class DLPOConfig:
     clip: float = 0.01  # PPO clip; matches the mean log-prob reduction (~0.2 with "sum")
     logprob_reduce: Literal["mean", "sum"] = "mean"
     alpha: float = 1.0  # weight of the reward (policy-gradient) term; the paper's alpha = 1
-    beta: float = 0.01  # weight of the denoising term (paper: 1; docs/methods.md says why 0.01); 0 = DDPO
+    demo_coef: float = 0.01  # the paper's beta, weight of the denoising term (paper: 1; docs/methods.md: why 0.01)
     penalty_mode: Literal["additive", "reward_shaping"] = "additive"
     bc_batch_size: int = 256  # demo chunks per minibatch for the additive denoising term
     actor_lr: float = 1e-4
@@ -71,7 +71,8 @@ def batch_advantages(scores: np.ndarray, clip: float, eps: float = 1e-8) -> np.n
 class DLPO(GroupPGMethod):
     Config = DLPOConfig
     transient = (*GroupPGMethod.transient, "demos")  # the training split of the cached demos
-    policy = "diffusion"
+    hash_aliases = {"demo_coef": "beta"}  # first published as `beta`, now only GRPO's and MixGRPO's KL weight
+    policy_family = "diffusion"
     def __init__(self, cfg: DLPOConfig, ctx):
         super().__init__(cfg, ctx)
         self.actor = ctx.policy
@@ -80,7 +81,7 @@ class DLPO(GroupPGMethod):
         self.ts = self.actor.timesteps(self.sampler)
         self.opt = torch.optim.Adam(self.actor.net.parameters(), lr=cfg.actor_lr)
         # (obs, chunks) of the demonstrations, kept in a tuple: derived data, not checkpointed state
-        self.demos = self.load_demos() if cfg.penalty_mode == "additive" and cfg.beta > 0 else None
+        self.demos = self.load_demos() if cfg.penalty_mode == "additive" and cfg.demo_coef > 0 else None
         self.start_groups()
 
     def load_demos(self) -> tuple[torch.Tensor, torch.Tensor]:
@@ -91,7 +92,7 @@ class DLPO(GroupPGMethod):
         ctx = self.ctx
         episodes, _ = get_demos(ctx.suite, ctx.task, ctx.budget.demo_episodes)
         train, _ = split_demos(episodes, ctx.pretrain_holdout, ctx.pretrain_seed)
-        return demo_tensors(train, ctx.spec, ctx.normalizer)
+        return demo_tensors(train, ctx.policy_spec, ctx.normalizer)
 
     # --- loss pieces ------------------------------------------------------------------------
     def demo_loss(self, generator: torch.Generator) -> torch.Tensor:
@@ -118,9 +119,9 @@ class DLPO(GroupPGMethod):
         cfg, gen = self.cfg, generator or self.ctx.generator
         w = cfg.alpha * adv
         stats = {"penalty": 0.0, "bc_loss": 0.0}
-        if cfg.penalty_mode == "reward_shaping" and cfg.beta > 0:
+        if cfg.penalty_mode == "reward_shaping" and cfg.demo_coef > 0:
             pen = self.shaping_penalty(obs, a0, j, gen)
-            w = w - cfg.beta * pen
+            w = w - cfg.demo_coef * pen
             stats["penalty"] = pen.mean().item()
         if cfg.pg == "ppo":
             loss, st = chain_step_loss(self.actor, self.sampler, obs, x, x_next, j, old_logp, w, cfg.clip, self.ts)
@@ -134,7 +135,7 @@ class DLPO(GroupPGMethod):
             st = {"pg_loss": loss.item(), "approx_kl": kl, "clipfrac": 0.0}
         if self.demos is not None:
             bc = self.demo_loss(gen)
-            loss = loss + cfg.beta * bc
+            loss = loss + cfg.demo_coef * bc
             stats["bc_loss"] = bc.item()
         return loss, {**st, **stats}
 

@@ -1,4 +1,4 @@
-"""DLPO with beta = 0: the same group policy gradient with no denoising (demonstration) term, i.e. DDPO
+"""DLPO with beta (`demo_coef`) = 0: the same group policy gradient with no denoising (demonstration) term, i.e. DDPO
 over episodes. The ablation behind DLPO's claim that dropping the term degrades fine-tuning; every other
 setting is DLPO's (methods/dlpo.py), so the two rows of a leaderboard differ in beta only."""
 
@@ -12,7 +12,7 @@ from methods.dlpo import DLPO, DLPOConfig
 
 @dataclass(frozen=True)
 class DLPOBeta0Config(DLPOConfig):
-    beta: float = 0.0
+    demo_coef: float = 0.0
 
 
 @register_method("dlpo_beta0")

@@ -66,7 +66,7 @@ def denoise_discount(n_steps: int, gamma_denoise: float) -> torch.Tensor:
 @register_method("dppo")
 class DPPO(OnPolicyMethod):
     Config = DPPOConfig
-    policy = "diffusion"
+    policy_family = "diffusion"
     presets = {
         "manipulation": {"n_envs": 50, "gamma": 0.999, "batch_size": 7_500, "update_epochs": 10,
                          "clip_base": 0.001, "clip": 0.01, "critic_warmup_iters": 2},
@@ -82,7 +82,7 @@ class DPPO(OnPolicyMethod):
         self.frozen = self.actor.frozen_copy()
         self.sampler = SamplerConfig("ddpm", min_sampling_std=cfg.min_sampling_std,
                                      min_logprob_std=cfg.min_logprob_std)
-        self.critic = Critic(ctx.spec.obs_dim, cfg.critic_dims)
+        self.critic = Critic(ctx.policy_spec.obs_dim, cfg.critic_dims)
         self.actor_opt = torch.optim.Adam(self.actor.net.parameters(), lr=cfg.actor_lr)
         self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.critic_lr)
         self.start_rollouts()

@@ -60,7 +60,7 @@ def fpo_ratio(loss_new: torch.Tensor, loss_old: torch.Tensor, mode: str) -> torc
 @register_method("fpo")
 class FPO(OnPolicyMethod):
     Config = FPOConfig
-    policy = "flow"
+    policy_family = "flow"
     eval_sampler = "flow-ode"
     transient = (*OnPolicyMethod.transient, "actor_params")
     presets = {"manipulation": {"gamma": 0.999, "n_envs": 50, "critic_warmup_iters": 2}}
@@ -68,7 +68,7 @@ class FPO(OnPolicyMethod):
     def __init__(self, cfg: FPOConfig, ctx):
         super().__init__(cfg, ctx)
         self.actor = ctx.policy
-        self.critic = Critic(ctx.spec.obs_dim, cfg.critic_dims)
+        self.critic = Critic(ctx.policy_spec.obs_dim, cfg.critic_dims)
         self.actor_params = list(self.actor.net.parameters())
         self.actor_opt = torch.optim.Adam(self.actor_params, lr=cfg.actor_lr)
         self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.critic_lr)

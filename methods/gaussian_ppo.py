@@ -52,7 +52,7 @@ class GaussianPPO(OnPolicyMethod):
     Config = GaussianPPOConfig
     transient = (*OnPolicyMethod.transient, "actor_params", "clip_param_list")  # references to parameters
     eval_sampler = "gaussian-mean"
-    policy = "gaussian"
+    policy_family = "gaussian"
     presets = {
         "manipulation": {"gamma": 0.999, "n_envs": 50, "batch_size": 7_500, "update_epochs": 10,
                          "critic_warmup_iters": 2},
@@ -69,7 +69,7 @@ class GaussianPPO(OnPolicyMethod):
         super().__init__(cfg, ctx)
         self.actor = ctx.policy
         self.actor.set_std_range(cfg.std_init, cfg.std_min, cfg.std_max)
-        self.critic = Critic(ctx.spec.obs_dim, cfg.critic_dims, cfg.critic_activation)
+        self.critic = Critic(ctx.policy_spec.obs_dim, cfg.critic_dims, cfg.critic_activation)
         # one Adam, two parameter groups: the same update as two optimizers, one call per step
         self.actor_params = list(self.actor.parameters())
         self.clip_param_list = self.actor_params + (list(self.critic.parameters()) if cfg.grad_clip_scope == "all"

@@ -49,8 +49,8 @@ class GRPOConfig:
 @register_method("grpo")
 class GRPO(GroupPGMethod):
     Config = GRPOConfig
-    policy = "diffusion"
-    transient = (*GroupPGMethod.transient, "mask")  # this iteration's stochastic steps (sampling_plan)
+    policy_family = "diffusion"
+    transient = (*GroupPGMethod.transient, "ts", "mask")  # this iteration's sampling plan, set at its start
     def __init__(self, cfg, ctx):
         super().__init__(cfg, ctx)
         self.actor = ctx.policy

@@ -59,7 +59,7 @@ class NCDPOConfig:
 @register_method("ncdpo")
 class NCDPO(OnPolicyMethod):
     Config = NCDPOConfig
-    policy = "diffusion"
+    policy_family = "diffusion"
     presets = {
         "manipulation": {"n_envs": 50, "gamma": 0.999, "batch_size": 7_500, "update_epochs": 10,
                          "critic_warmup_iters": 2},
@@ -73,7 +73,7 @@ class NCDPO(OnPolicyMethod):
         self.sampler = SamplerConfig(cfg.sampler, cfg.sampler_steps, cfg.eta, cfg.min_sampling_std,
                                      cfg.min_logprob_std, logprob_reduce=cfg.logprob_reduce)
         self.ts = self.actor.timesteps(self.sampler)
-        self.critic = Critic(ctx.spec.obs_dim, cfg.critic_dims)
+        self.critic = Critic(ctx.policy_spec.obs_dim, cfg.critic_dims)
         self.actor_opt = torch.optim.Adam(self.actor.net.parameters(), lr=cfg.actor_lr)
         self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.critic_lr)
         self.start_rollouts()

@@ -61,7 +61,7 @@ def candidate_logits(pred, cands, alive, temperature: float, reduce: str):
 class NeighborGRPO(GroupPGMethod):
     Config = NeighborGRPOConfig
     eval_sampler = "ode"
-    policy = "diffusion"
+    policy_family = "diffusion"
     def __init__(self, cfg, ctx):
         super().__init__(cfg, ctx)
         self.actor = ctx.policy

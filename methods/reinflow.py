@@ -102,7 +102,7 @@ def decayed_max_std(iteration: int, total: int, min_std: float, max_std: float, 
 @register_method("reinflow")
 class ReinFlow(OnPolicyMethod):
     Config = ReinFlowConfig
-    policy = "flow"
+    policy_family = "flow"
     eval_sampler = "flow-ode"
     transient = (*OnPolicyMethod.transient, "actor_params", "planned_iterations")
     presets = {
@@ -115,16 +115,16 @@ class ReinFlow(OnPolicyMethod):
     def __init__(self, cfg: ReinFlowConfig, ctx):
         super().__init__(cfg, ctx)
         self.actor = ctx.policy
-        self.noise = NoiseNet(self.actor.cfg.flow_time_dim + ctx.spec.obs_dim, self.actor.shape, cfg.noise_dims,
+        self.noise = NoiseNet(self.actor.cfg.flow_time_dim + ctx.policy_spec.obs_dim, self.actor.shape, cfg.noise_dims,
                               cfg.noise_activation, cfg.min_std, cfg.max_std)
-        self.critic = Critic(ctx.spec.obs_dim, cfg.critic_dims)
+        self.critic = Critic(ctx.policy_spec.obs_dim, cfg.critic_dims)
         self.actor_params = [*self.actor.net.parameters(), *self.noise.parameters()]
         self.actor_opt = torch.optim.AdamW(self.actor_params, lr=cfg.actor_lr, weight_decay=0.0)
         self.critic_opt = torch.optim.AdamW(self.critic.parameters(), lr=cfg.critic_lr,
                                             weight_decay=cfg.critic_weight_decay)
         self.start_rollouts()
         self.scaler = RunningReturnStd(cfg.n_envs, gamma=cfg.gamma) if cfg.reward_scaling else None
-        per_iteration = self.env_steps_per_iteration(cfg, ctx.spec)
+        per_iteration = self.env_steps_per_iteration(cfg, ctx.policy_spec)
         self.planned_iterations = max(1, -(-ctx.budget.env_steps // per_iteration))
         self.max_std = cfg.max_std  # the current upper noise bound (learn_decay moves it)
         self.noise.set_range(cfg.min_std, self.max_std)

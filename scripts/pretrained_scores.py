@@ -30,16 +30,17 @@ def score(suite_name: str, task: str, method: str) -> dict:
     args = pretrain_args(spec)
     t0 = time.perf_counter()
     policy, normalizer, info, built_s = pretrain(*args)
-    raw_spec = settings.chunk.apply(suite.spec(task))
-    ev = Evaluator(suite, task, raw_spec, budget.eval_episodes, spec.seed)
-    parts = EvalParts(EVAL_SAMPLER if method_cls.policy == "diffusion" else None)
+    env_spec = settings.chunk.apply(suite.spec(task))
+    ev = Evaluator(suite, task, env_spec, budget.eval_episodes, spec.seed)
+    parts = EvalParts(EVAL_SAMPLER if method_cls.policy_family == "diffusion" else None)
     try:
-        det = raw_spec.eval_deterministic
+        det = env_spec.eval_deterministic
         rets, succ, _ = ev.run(normalizer, lambda o: act_with(policy, parts, o, ev.generator, det))
     finally:
         ev.close()
     norm = suite.normalized_score(task, rets, succ)
-    return {"suite": suite_name, "task": task, "family": method_cls.policy, "normalized_score": float(norm.mean()),
+    return {"suite": suite_name, "task": task, "family": method_cls.policy_family,
+            "normalized_score": float(norm.mean()),
             "success_rate": float(succ.mean()), "return_mean": float(rets.mean()), "episodes": len(rets),
             "bc_steps": info["bc_steps"], "kept_step": info["kept_step"], "seconds": time.perf_counter() - t0}
 

@@ -190,7 +190,7 @@ def _train(recipe: ExpertRecipe, root: Path, log) -> dict:
 class GymSuite(Suite):
     tasks = tuple(TASKS)
     default_tasks = ("hopper", "walker2d", "halfcheetah")
-    family = "locomotion"
+    preset_family = "locomotion"
     eval_rule = ("one 1000-step episode per fixed reset seed; score = D4RL-style normalized return "
                  "(-v2 references, v5 envs)")
     max_eval_envs = 16

@@ -106,7 +106,7 @@ class MetaWorldSuite(Suite):
     # 0.25 and 0.50, see the README; reach, drawer-open and MT10's easy tasks start near 1.0).
     default_tasks = ("pick-place-v3", "push-v3")
     task_groups = {"MT10": MT10}
-    family = "manipulation"
+    preset_family = "manipulation"
     eval_rule = ("one 500-step episode per fixed state id (MT1 train task id % 50); "
                  "success = info['success'] at any step")
     max_eval_envs = 10

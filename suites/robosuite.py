@@ -163,7 +163,7 @@ class RobosuiteSuite(Suite):
     tasks = tuple(TASKS)
     # where the shared pretrained policy leaves room (docs/pretrained-scores.md): Lift starts at 94-100%
     default_tasks = ("PickPlaceCan", "Stack")
-    family = "manipulation"
+    preset_family = "manipulation"
     eval_rule = ("one episode per fixed state id (Lift 100, Stack/PickPlaceCan 200 steps); "
                  "success = env._check_success() at any step")
     max_eval_envs = 8

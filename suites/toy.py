@@ -121,7 +121,7 @@ class ToySuite(Suite):
     tasks = ("bandit", "reach")
     default_tasks = ("bandit", "reach")
     budget_overrides = {"standard": {"rollout": {"n_envs": 40, "n_steps": 100, "n_groups": 8, "group_size": 8}}}
-    family = "toy"
+    preset_family = "toy"
     eval_rule = "one episode per fixed evaluation state; bandit: return (optimum 1.0); reach: success"
 
     SPECS = {

@@ -65,7 +65,7 @@ def test_list_json(capfd):
     for name, s in data["suites"].items():
         assert s["tasks"] == list(SUITES.get(name).tasks) and set(s["default_tasks"]) <= set(s["tasks"])
     for name, m in data["methods"].items():
-        assert m["policy"] == METHODS.get(name).policy and isinstance(m["config"], dict)
+        assert m["policy_family"] == METHODS.get(name).policy_family and isinstance(m["config"], dict)
     samplers = {name: m["eval_sampler"] for name, m in data["methods"].items()}
     assert samplers["neighbor_grpo"] == samplers["mix_grpo"] == "ode" and samplers["dppo"] == "ddpm"
     assert samplers["gaussian_ppo"] == "gaussian-mean"

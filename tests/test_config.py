@@ -203,7 +203,7 @@ class FakeMethod:
 
 
 class FakeSuite:
-    family, name = "fam", "fakesuite"
+    preset_family, name = "fam", "fakesuite"
 
 
 FAKE_BUDGET = Budget("fake", 10, 5, 1, 1, 1, 1, {"n_envs": 4, "update_epochs": 3, "not_a_field": 9})
@@ -278,3 +278,20 @@ def test_later_added_settings_at_default_leave_hashes_unchanged():
     bf16 = TrialSpec("toy", "reach", "dppo", 0, "smoke", (("policy.precision", "bf16"),))
     assert config_hash(bf16) != config_hash(base)
     assert PolicySettings().with_overrides({"precision": "bf16"}).as_key()["diffusion"]["precision"] == "bf16"
+
+
+def test_renamed_config_fields_keep_their_published_hash():
+    """DLPO's demonstration weight was published as `beta`; with hash_aliases its trials keep their ids."""
+    from bench.overrides import config_hash, trial_config
+    from bench.trial import TrialSpec
+
+    spec = TrialSpec("toy", "bandit", "dlpo", 0, "quick")
+    suite, method_cls, budget, cfg, settings = trial_config(spec)
+    assert method_cls.hash_aliases == {"demo_coef": "beta"} and not hasattr(cfg, "beta")
+    fields_ = asdict(cfg)
+    fields_["beta"] = fields_.pop("demo_coef")
+    published = stable_hash({"method": fields_, "policy": settings.as_key("diffusion"), "budget": asdict(budget),
+                             "spec": asdict(settings.chunk.apply(suite.spec("bandit")))})
+    assert config_hash(spec) == published
+    other = TrialSpec("toy", "bandit", "dlpo", 0, "quick", (("demo_coef", "0.5"),))
+    assert config_hash(other) != published

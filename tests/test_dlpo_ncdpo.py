@@ -60,7 +60,7 @@ def _independent_logp(method, obs, x, x_next, j):
 
 @pytest.mark.parametrize("pg", ["ppo", "reinforce"])
 def test_dlpo_beta0_gradients_equal_plain_policy_gradient(pg):
-    method, ctx = _dlpo(beta=0, pg=pg)
+    method, ctx = _dlpo(demo_coef=0, pg=pg)
     try:
         assert method.demos is None  # beta = 0: no demonstration term at all (DDPO)
         obs, x, x_next, j, old_logp, adv, _ = _pairs(method, ctx)
@@ -83,7 +83,7 @@ def test_dlpo_beta0_gradients_equal_plain_policy_gradient(pg):
 
 
 def test_dlpo_demo_term_is_the_pretraining_bc_loss():
-    method, ctx = _dlpo(beta=0.5)
+    method, ctx = _dlpo(demo_coef=0.5)
     try:
         episodes, _ = get_demos(ctx.suite, ctx.task, ctx.budget.demo_episodes)
         # behaviour cloning's split: a permutation seeded by the trial's pretraining seed, 10% held out
@@ -92,9 +92,9 @@ def test_dlpo_demo_term_is_the_pretraining_bc_loss():
         n_hold = int(0.1 * len(episodes))
         assert n_hold > 0
         train = [episodes[i] for i in order[n_hold:]]
-        obs_d, act_d = demo_tensors(train, ctx.spec, ctx.normalizer)  # the pretraining code's tensors
+        obs_d, act_d = demo_tensors(train, ctx.policy_spec, ctx.normalizer)  # the pretraining code's tensors
         assert torch.equal(method.demos[0], obs_d) and torch.equal(method.demos[1], act_d)
-        obs_all, _ = demo_tensors(episodes, ctx.spec, ctx.normalizer)
+        obs_all, _ = demo_tensors(episodes, ctx.policy_spec, ctx.normalizer)
         assert len(obs_d) < len(obs_all)  # the held-out episodes are not trained on
         assert act_d.shape[1:] == method.actor.shape  # chunked with the policy's horizon
         g1, g2 = torch.Generator().manual_seed(5), torch.Generator().manual_seed(5)
@@ -114,7 +114,7 @@ def test_dlpo_demo_term_is_the_pretraining_bc_loss():
 
 
 def test_dlpo_reward_shaping_weights_logprobs_by_renoising_penalty():
-    method, ctx = _dlpo(penalty_mode="reward_shaping", beta=0.3, alpha=2.0)
+    method, ctx = _dlpo(penalty_mode="reward_shaping", demo_coef=0.3, alpha=2.0)
     try:
         assert method.demos is None
         obs, x, x_next, j, old_logp, adv, a0 = _pairs(method, ctx)

@@ -69,7 +69,7 @@ def test_the_pretrained_export_scores_what_the_trials_step_0_scored(sweep, capfd
 def test_load_policy_acts_on_raw_observations_with_history_and_chunks(sweep, monkeypatch):
     row = _final_rows(sweep).set_index("method").loc["dppo"]
     policy = load_policy(sweep / json.loads(row.meta)["policy_file"])
-    obs_dim, act_dim = policy.raw_spec.obs_dim, policy.raw_spec.act_dim
+    obs_dim, act_dim = policy.env_spec.obs_dim, policy.env_spec.act_dim
     a = policy.act(np.zeros(obs_dim))
     assert a.shape == (act_dim,) and np.all(np.isfinite(a))
     policy.reset()
@@ -77,7 +77,7 @@ def test_load_policy_acts_on_raw_observations_with_history_and_chunks(sweep, mon
 
     # the decision points and the stacked history LoadedPolicy feeds its network (To = 2, 2 steps a chunk)
     policy.reset()
-    policy.raw_spec = type(policy.raw_spec)(**{**policy.raw_spec.__dict__, "cond_steps": 2, "act_steps": 2})
+    policy.env_spec = type(policy.env_spec)(**{**policy.env_spec.__dict__, "cond_steps": 2, "act_steps": 2})
     seen = []
     monkeypatch.setattr(policy, "act_chunk", lambda o: seen.append(o.clone()) or torch.zeros(len(o), 4, act_dim))
     monkeypatch.setattr(policy.normalizer, "obs", lambda x: x)

@@ -84,7 +84,7 @@ def _reinflow(task="reach"):
 def test_reinflow_chain_logprob_is_the_closed_form_gaussian_and_rescores_exactly():
     method, ctx = _reinflow()
     try:
-        obs = torch.randn(16, ctx.spec.obs_dim)
+        obs = torch.randn(16, ctx.policy_spec.obs_dim)
         with torch.no_grad():
             chain, logp, raw, ent, _ = method.walk(obs)
             K, (Ta, Da) = method.actor.K, method.actor.shape
@@ -125,7 +125,7 @@ def test_reinflow_noise_free_chain_is_the_bc_ode_sampler():
     method, ctx = _reinflow()
     try:
         method.noise.set_range(1e-12, 1e-12)
-        obs = torch.randn(8, ctx.spec.obs_dim)
+        obs = torch.randn(8, ctx.policy_spec.obs_dim)
         ctx.generator.manual_seed(5)
         with torch.no_grad():
             chain = method.walk(obs)[0]
@@ -153,7 +153,7 @@ def _fpo(mode="averaged"):
 def test_fpo_estimator_is_one_at_theta_old_and_its_gradient_is_the_cfm_gradient(mode):
     method, ctx = _fpo(mode)
     try:
-        obs = torch.randn(12, ctx.spec.obs_dim)
+        obs = torch.randn(12, ctx.policy_spec.obs_dim)
         with torch.no_grad():
             _, ex = method.rollout_step(obs)
         new = method.cfm(obs, ex["actions"], ex["t"], ex["eps"])
@@ -178,7 +178,7 @@ def test_fpo_estimator_is_one_at_theta_old_and_its_gradient_is_the_cfm_gradient(
 def test_fpo_step_with_positive_advantage_lowers_that_samples_cfm_loss():
     method, ctx = _fpo()
     try:
-        obs = torch.randn(1, ctx.spec.obs_dim)
+        obs = torch.randn(1, ctx.policy_spec.obs_dim)
         with torch.no_grad():
             _, ex = method.rollout_step(obs)
         opt = torch.optim.SGD(method.actor.net.parameters(), lr=1e-2)

@@ -54,7 +54,7 @@ def test_trial_runs_with_policy_options(sets):
     r = run_trial(TrialSpec("toy", "reach", "dppo", 0, "smoke", sets))
     assert r["status"] == "ok", r["error"]
     method, ctx = build_method(TrialSpec("toy", "reach", "dppo", 0, "smoke", sets))
-    assert ctx.env.reset().shape[1] == ctx.spec.obs_dim
+    assert ctx.env.reset().shape[1] == ctx.policy_spec.obs_dim
     ctx.env.close()
 
 

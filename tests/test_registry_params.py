@@ -150,7 +150,7 @@ def test_checkpoint_roundtrip(method, task):
 def test_method_declares_contract(method):
     cls = METHODS.get(method)
     assert cls.name == method
-    assert cls.policy in FAMILIES
+    assert cls.policy_family in FAMILIES
     cfg = cls.Config()
     names = {f.name for f in fields(cfg)}
     assert cls.n_envs(cfg) >= 1
@@ -174,7 +174,7 @@ def test_suite_spec_consistent(suite_name):
     tasks = tuple(suite.tasks)
     assert tasks and len(set(tasks)) == len(tasks)
     assert suite.default_tasks and set(suite.default_tasks) <= set(tasks)
-    assert isinstance(suite.family, str) and suite.family
+    assert isinstance(suite.preset_family, str) and suite.preset_family
     assert isinstance(suite.eval_rule, str) and suite.eval_rule, "every suite states its evaluation protocol"
     for task in tasks:
         spec = suite.spec(task)

@@ -34,14 +34,14 @@ class VPGConfig:
 @register_method("vpg")
 class VPG(OnPolicyMethod):
     Config = VPGConfig
-    policy = "gaussian"  # fine-tunes the shared BC Gaussian checkpoint
+    policy_family = "gaussian"  # fine-tunes the shared BC Gaussian checkpoint
     eval_sampler = "gaussian-mean"
 
     def __init__(self, cfg: VPGConfig, ctx):
         super().__init__(cfg, ctx)
         self.actor = ctx.policy
         self.actor.set_std_range(cfg.std, cfg.std, cfg.std)
-        self.critic = Critic(ctx.spec.obs_dim)
+        self.critic = Critic(ctx.policy_spec.obs_dim)
         self.actor_opt = torch.optim.Adam(self.actor.net.parameters(), lr=cfg.actor_lr)
         self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.critic_lr)
         self.start_rollouts()
