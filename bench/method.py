@@ -177,6 +177,8 @@ class Method(ABC):
         state = copy.deepcopy(state)
         self.ctx.policy.load_state_dict(state.pop("policy"))
         for k, v in state.items():
+            if k in self.transient:  # rebuilt by __init__ (checkpoints of earlier versions may hold it)
+                continue
             cur = getattr(self, k)
             if hasattr(cur, "load_state_dict"):
                 cur.load_state_dict(v)
