@@ -25,10 +25,10 @@ def resolve_device(name: str, local: bool = True) -> str:
 
 
 def move_nets(method, device: str) -> None:
-    """Put every network of a method on `device`: policies move only their networks (see
-    DiffusionPolicy.to_device), critics and frozen copies move whole. Optimizers keep working:
-    .to() swaps parameter data in place."""
-    for v in vars(method).values():
+    """Put every network the method declares (`Method.networks()`) on `device`: policies move only their
+    networks (see DiffusionPolicy.to_device), critics and frozen copies move whole. Optimizers keep
+    working: .to() swaps parameter data in place."""
+    for v in method.networks().values():
         if hasattr(v, "to_device"):
             v.to_device(device)
         elif isinstance(v, torch.nn.Module):

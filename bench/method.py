@@ -159,6 +159,12 @@ class Method(ABC):
         another sampler (the ODE of MixGRPO and Neighbor GRPO) return theirs."""
         return EVAL_SAMPLER
 
+    def networks(self) -> dict[str, torch.nn.Module]:
+        """The networks this method owns, by name, which the harness places on the trial's device. Default:
+        every attribute that is an nn.Module (policies, critics, frozen copies, noise networks); a method
+        that keeps networks elsewhere (in a list or dict) overrides this to declare them."""
+        return {k: v for k, v in vars(self).items() if isinstance(v, torch.nn.Module)}
+
     def state_dict(self) -> dict[str, Any]:
         """Everything needed to resume fine-tuning, collected generically: every attribute that has
         a state_dict() (networks, optimizers, reward scalers), plus plain numbers and tensors

@@ -22,7 +22,7 @@ from torch import nn
 
 from bench.advantage import RunningReturnStd
 from bench.onpolicy import OnPolicyMethod
-from bench.policies.nets import Critic, mlp
+from bench.policies.nets import Critic, mlp, run_on_device
 from bench.ppo import clipped_policy_loss, minibatches, normalize
 from bench.registry import register_method
 
@@ -78,7 +78,7 @@ class NoiseNet(nn.Module):
 
     def forward(self, time_emb: torch.Tensor, obs: torch.Tensor) -> torch.Tensor:
         """time_emb (B, E), obs (B, obs_dim) -> std (B, Ta, Da)."""
-        raw = torch.tanh(self.net(torch.cat([time_emb, obs], -1)))
+        raw = torch.tanh(run_on_device(self.net, torch.cat([time_emb, obs], -1)))
         logvar = self.logvar_min + (self.logvar_max - self.logvar_min) * (raw + 1) / 2
         return torch.exp(0.5 * logvar).view(-1, *self.shape)
 

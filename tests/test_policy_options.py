@@ -85,3 +85,23 @@ def test_mlp_direct_forward_equals_module_by_module(activation, residual):
     g_fast = torch.autograd.grad(fast.sum(), list(net.parameters()))
     g_slow = torch.autograd.grad(torch.nn.Sequential.forward(net, x).sum(), list(net.parameters()))
     assert all(torch.equal(a, b) for a, b in zip(g_fast, g_slow))
+
+
+def test_the_harness_moves_every_declared_network():
+    """move_nets places what Method.networks() declares: by default every nn.Module attribute; a network
+    kept in a list is moved once the method declares it (the meta device stands in for a GPU)."""
+    from bench.device import move_nets
+    from bench.trial import TrialSpec, build_method
+
+    method, ctx = build_method(TrialSpec("toy", "reach", "reinflow", 0, "smoke"))
+    try:
+        extra = torch.nn.Linear(2, 2)
+        method.extras_list = [extra]
+        move_nets(method, "meta")
+        assert next(method.critic.parameters()).is_meta and next(method.noise.parameters()).is_meta
+        assert next(method.actor.net.parameters()).is_meta and not next(extra.parameters()).is_meta
+        method.networks = lambda: {"extra": extra}
+        move_nets(method, "meta")
+        assert next(extra.parameters()).is_meta
+    finally:
+        ctx.env.close()
