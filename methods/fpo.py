@@ -8,6 +8,10 @@ and the update uses the same draws in every epoch:
     ratio_mode "averaged" (FPO):   r = exp(mean_j l_j(theta_old) - mean_j l_j(theta)), one ratio per env step;
     ratio_mode "per_sample" (FPO++): r_j = exp(l_j(theta_old) - l_j(theta)), every draw its own clipped term.
 PPO's clip, a critic with GAE, no entropy term; evaluation runs the same ODE, noise free.
+FPO++'s safeguards are options (off by default, vanilla FPO has none): `loss_clamp` (hard clamp of both
+losses, 20 in FPO++ locomotion), `log_ratio_cap` (the log-ratio capped from above with a straight-through
+gradient, 10 there) and `trust_region="aspo"` (PPO's clip where A > 0, SPO's
+r A - |A| / (2 clip) (r - 1)^2 where A <= 0).
 Readings and deviations: docs/methods.md, "FPO".
 """
 
@@ -42,6 +46,9 @@ class FPOConfig:
     ratio_mode: Literal["averaged", "per_sample"] = "averaged"
     cfm_scope: Literal["executed", "chunk"] = "executed"  # which chunk steps the CFM loss covers
     action_perturb_std: float = 0.0  # Gaussian noise on the executed chunk (FPO++ locomotion: 0.02)
+    trust_region: Literal["ppo", "aspo"] = "ppo"  # aspo: FPO++ locomotion's default
+    loss_clamp: float | None = None  # FPO++ locomotion: 20
+    log_ratio_cap: float | None = None  # FPO++ locomotion: 10 (straight-through)
     vf_coef: float = 0.5
     max_grad_norm: float | None = 1.0  # over the actor's parameters
     reward_scaling: bool = True
@@ -55,6 +62,19 @@ def fpo_ratio(loss_new: torch.Tensor, loss_old: torch.Tensor, mode: str) -> torc
     if mode == "averaged":
         return loss_old.mean(1) - loss_new.mean(1)
     return loss_old - loss_new
+
+
+def clamp_ste(x: torch.Tensor, upper: float) -> torch.Tensor:
+    """min(x, upper) in the forward pass, the identity in the backward pass (straight-through)."""
+    return x - (x - x.clamp(max=upper)).detach()
+
+
+def aspo_objective(ratio: torch.Tensor, adv: torch.Tensor, clip: float) -> torch.Tensor:
+    """Elementwise FPO++ ASPO objective (to maximize): PPO's clipped surrogate where A > 0, SPO's
+    r A - |A| (r - 1)^2 / (2 clip) where A <= 0."""
+    ppo = torch.min(ratio * adv, ratio.clamp(1 - clip, 1 + clip) * adv)
+    spo = ratio * adv - adv.abs() / (2 * clip) * (ratio - 1) ** 2
+    return torch.where(adv > 0, ppo, spo)
 
 
 @register_method("fpo")
@@ -90,11 +110,19 @@ class FPO(OnPolicyMethod):
         return actions, {"actions": actions, "t": t, "eps": eps, "cfm_old": self.cfm(obs, actions, t, eps)}
 
     def policy_loss(self, obs, ex, adv, i):
+        cfg = self.cfg
         new = self.cfm(obs[i], ex["actions"][i], ex["t"][i], ex["eps"][i])
-        log_ratio = fpo_ratio(new, ex["cfm_old"][i], self.cfg.ratio_mode)
+        old = ex["cfm_old"][i]
+        if cfg.loss_clamp is not None:  # hard clamps: no gradient through a clamped loss
+            new, old = new.clamp(max=cfg.loss_clamp), old.clamp(max=cfg.loss_clamp)
+        log_ratio = fpo_ratio(new, old, cfg.ratio_mode)
+        if cfg.log_ratio_cap is not None:
+            log_ratio = clamp_ste(log_ratio, cfg.log_ratio_cap)
         a = normalize(adv[i])
         a = a if log_ratio.dim() == 1 else a[:, None].expand_as(log_ratio)
-        pg, kl, clipfrac = clipped_policy_loss(log_ratio, torch.zeros_like(log_ratio), a, self.cfg.clip)
+        pg, kl, clipfrac = clipped_policy_loss(log_ratio, torch.zeros_like(log_ratio), a, cfg.clip)
+        if cfg.trust_region == "aspo":
+            pg = -aspo_objective(log_ratio.exp(), a, cfg.clip).mean()
         return pg, {"pg_loss": pg.item(), "approx_kl": kl.item(), "clipfrac": clipfrac.item(),
                     "abs_log_ratio": log_ratio.abs().mean().item(), "cfm_loss": new.mean().item()}
 

@@ -195,3 +195,36 @@ def test_fpo_step_with_positive_advantage_lowers_that_samples_cfm_loss():
                 ex["cfm_old"] = method.cfm(obs, ex["actions"], ex["t"], ex["eps"])
     finally:
         ctx.env.close()
+
+
+def test_fpo_aspo_is_ppo_for_positive_and_spo_for_negative_advantages_and_the_cap_is_straight_through():
+    from methods.fpo import aspo_objective, clamp_ste
+
+    ratio = torch.tensor([0.8, 0.97, 1.0, 1.02, 1.3])
+    pos, neg, clip = torch.full((5,), 2.0), torch.full((5,), -2.0), 0.05
+    ppo = torch.min(ratio * pos, ratio.clamp(1 - clip, 1 + clip) * pos)
+    assert torch.equal(aspo_objective(ratio, pos, clip), ppo)  # elementwise, not reduced first
+    spo = ratio * neg - 2.0 / (2 * clip) * (ratio - 1) ** 2
+    assert torch.equal(aspo_objective(ratio, neg, clip), spo)
+    mixed = aspo_objective(ratio, torch.tensor([2.0, -2.0, 2.0, -2.0, 2.0]), clip)
+    assert torch.equal(mixed, torch.where(torch.tensor([1, 0, 1, 0, 1]).bool(), ppo, spo))
+    x = torch.tensor([1.0, 12.0], requires_grad=True)
+    y = clamp_ste(x, 10.0)
+    assert y.tolist() == [1.0, 10.0]
+    y.sum().backward()
+    assert x.grad.tolist() == [1.0, 1.0]  # the capped element still gets its gradient
+
+
+def test_fpo_safeguards_change_nothing_at_theta_old_and_run():
+    over = (("trust_region", "aspo"), ("loss_clamp", "20"), ("log_ratio_cap", "10"), ("ratio_mode", "per_sample"))
+    method, ctx = build_method(TrialSpec("toy", "reach", "fpo", 0, "smoke", overrides=over))
+    try:
+        obs = torch.randn(12, ctx.policy_spec.obs_dim)
+        with torch.no_grad():
+            _, ex = method.rollout_step(obs)
+        ex = {k: v for k, v in ex.items()}
+        loss, st = method.policy_loss(obs, ex, torch.randn(12), torch.arange(12))
+        assert st["abs_log_ratio"] == 0.0 and st["clipfrac"] == 0.0 and torch.isfinite(loss)
+        assert all(math.isfinite(v) for v in method.train_iteration().values())
+    finally:
+        ctx.env.close()
