@@ -51,6 +51,9 @@ def _parser() -> argparse.ArgumentParser:
                      help="print the plan (trials, iterations, evaluation points, estimated time); run nothing")
     run.add_argument("--json", action="store_true", help="with --dry-run: the plan as JSON")
 
+    mrg = sub.add_parser("merge", help="merge results directories into one (e.g. sweeps run apart)")
+    mrg.add_argument("--results", nargs="+", required=True, metavar="DIR", help="directories to merge from")
+    mrg.add_argument("--into", required=True, metavar="DIR", help="the directory that receives their trials")
     rep = sub.add_parser("report", help="regenerate the leaderboard from results")
     rep.add_argument("--results", nargs="+", default=["results"], metavar="DIR",
                      help="one or more results directories, merged into one leaderboard")
@@ -215,6 +218,16 @@ def cmd_report(args) -> None:
     print(f"wrote {out['markdown']}, {out['html']}, {out['csv']}, {out['json']} and {out['figures']}/")
 
 
+def cmd_merge(args) -> None:
+    from bench.results import merge_dirs
+
+    for d in args.results:
+        if not Path(d).is_dir():
+            raise UserError(f"results directory {d!r} does not exist")
+    added = merge_dirs([Path(d) for d in args.results], Path(args.into))
+    print(f"merged {added} new trial(s) into {args.into}")
+
+
 def cmd_demos(args) -> None:
     from bench.config import get_budget
     from bench.data import demo_quality
@@ -312,7 +325,7 @@ def main(argv: list[str] | None = None) -> int:
     os.environ.setdefault("RAY_AUTH_MODE", "disabled")
     try:
         args = _parser().parse_args(argv)
-        handler = {"list": cmd_list, "run": cmd_run, "report": cmd_report, "demos": cmd_demos,
+        handler = {"list": cmd_list, "run": cmd_run, "report": cmd_report, "merge": cmd_merge, "demos": cmd_demos,
                    "perf": cmd_perf, "eval": cmd_eval}[args.cmd]
         return handler(args) or 0
     except UserError as exc:

@@ -346,3 +346,32 @@ def test_a_missing_simulator_names_its_extra_and_every_extra_exists(suite_name, 
                      "--results", tmp_path / "r")
     assert_user_error(rc, err, module, f"diffrl-bench[{suite.requires[0][1].partition('[')[2]}")
     assert not (tmp_path / "r" / RESULTS_FILE).exists()
+
+
+def test_merge_adds_other_directories_trials_and_refuses_conflicting_rows(capfd, tmp_path):
+    a, b, into = tmp_path / "a", tmp_path / "b", tmp_path / "into"
+    for d, m in ((a, "gaussian_ppo"), (b, "dppo")):
+        rc, _, err = cli(capfd, "run", "--suite", "toy", "--tasks", "bandit", "--methods", m, "--budget", "smoke",
+                         "--seeds", "1", "--scheduler", "serial", "--results", d)
+        assert rc == 0, err
+    rc, out, err = cli(capfd, "merge", "--results", a, b, "--into", into)
+    assert rc == 0 and "merged 2 new trial(s)" in out, err
+    merged = pd.read_parquet(into / RESULTS_FILE)
+    parts = pd.concat([pd.read_parquet(d / RESULTS_FILE) for d in (a, b)]).sort_values(["trial_id", "eval_index"])
+    pd.testing.assert_frame_equal(merged.reset_index(drop=True), parts.reset_index(drop=True))
+    curves = pd.read_parquet(into / "curves.parquet")
+    assert set(curves.trial_id) == set(merged.trial_id) and len(curves) == sum(
+        len(pd.read_parquet(d / "curves.parquet")) for d in (a, b))
+    # the merged directory resumes like one sweep: nothing left to run
+    rc, out, _ = cli(capfd, "run", "--suite", "toy", "--tasks", "bandit", "--methods", "gaussian_ppo,dppo",
+                     "--budget", "smoke", "--seeds", "1", "--scheduler", "serial", "--results", into)
+    assert rc == 0 and "2 already done, 0 to run" in out
+    rc, out, _ = cli(capfd, "merge", "--results", a, "--into", into)  # identical copies: kept once
+    assert rc == 0 and "merged 0 new" in out
+    bad = pd.read_parquet(a / RESULTS_FILE)
+    bad.loc[bad.index[-1], "normalized_score"] += 1.0
+    bad.to_parquet(a / RESULTS_FILE, index=False)
+    before = (into / RESULTS_FILE).read_bytes()
+    rc, _, err = cli(capfd, "merge", "--results", a, "--into", into)
+    assert_user_error(rc, err, "different rows")
+    assert (into / RESULTS_FILE).read_bytes() == before
