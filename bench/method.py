@@ -117,6 +117,9 @@ class Method(ABC):
     # config fields renamed after results were published: {new name: old name}. Config hashes (trial ids)
     # use the old names, so the trials already in results tables keep their ids.
     hash_aliases: ClassVar[dict[str, str]] = {}
+    # config fields added after results were published: {name: default}. Left out of config hashes while at
+    # their default, so a new option does not change the id of trials that never used it.
+    later_defaults: ClassVar[dict[str, Any]] = {}
 
     def __init__(self, cfg: Any, ctx: TrialContext):
         self.cfg, self.ctx = cfg, ctx

@@ -76,6 +76,9 @@ def config_hash(spec: TrialSpec) -> str:
     fields_ = asdict(cfg)
     for new, old in method_cls.hash_aliases.items():
         fields_[old] = fields_.pop(new)
+    for name, default in method_cls.later_defaults.items():
+        if fields_.get(name) == default:
+            del fields_[name]
     return stable_hash({"method": fields_, "policy": settings.as_key(method_cls.policy_family),
                         "budget": asdict(budget), "spec": asdict(settings.chunk.apply(suite.spec(spec.task)))})
 

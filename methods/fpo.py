@@ -83,6 +83,7 @@ class FPO(OnPolicyMethod):
     policy_family = "flow"
     eval_sampler = "flow-ode"
     transient = (*OnPolicyMethod.transient, "actor_params")
+    later_defaults = {"trust_region": "ppo", "loss_clamp": None, "log_ratio_cap": None}  # the FPO++ options
     presets = {"manipulation": {"gamma": 0.999, "n_envs": 50, "critic_warmup_iters": 2}}
 
     def __init__(self, cfg: FPOConfig, ctx):

@@ -295,3 +295,16 @@ def test_renamed_config_fields_keep_their_published_hash():
     assert config_hash(spec) == published
     other = TrialSpec("toy", "bandit", "dlpo", 0, "quick", (("demo_coef", "0.5"),))
     assert config_hash(other) != published
+
+
+def test_options_added_later_leave_the_hash_of_trials_that_do_not_use_them():
+    from bench.overrides import config_hash, trial_config
+    from bench.trial import TrialSpec
+
+    spec = TrialSpec("toy", "reach", "fpo", 0, "quick")
+    suite, method_cls, budget, cfg, settings = trial_config(spec)
+    fields_ = {k: v for k, v in asdict(cfg).items() if k not in method_cls.later_defaults}
+    before = stable_hash({"method": fields_, "policy": settings.as_key("flow"), "budget": asdict(budget),
+                          "spec": asdict(settings.chunk.apply(suite.spec("reach")))})
+    assert config_hash(spec) == before  # the hash FPO's trials had before the FPO++ options existed
+    assert config_hash(TrialSpec("toy", "reach", "fpo", 0, "quick", (("loss_clamp", "20"),))) != before
