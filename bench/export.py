@@ -32,8 +32,8 @@ FORMAT = 1
 @dataclass
 class EvalParts:
     """How a method's policy acts in evaluation: the diffusion sampler (None for Gaussian and flow policies,
-    which act through their own `sample`) and,
-    for DPPO, the frozen pretrained network that runs the first n_frozen denoising steps."""
+    which act through their own `sample`) and, for DPPO, the frozen pretrained network that runs the first
+    n_frozen denoising steps."""
 
     sampler: SamplerConfig | None
     frozen: torch.nn.Module | None = None

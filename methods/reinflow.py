@@ -22,11 +22,9 @@ from torch import nn
 
 from bench.advantage import RunningReturnStd
 from bench.onpolicy import OnPolicyMethod
-from bench.policies.nets import Critic, mlp, run_on_device
+from bench.policies.nets import LOG_2PI, Critic, mlp, normal_logprob, run_on_device
 from bench.ppo import clipped_policy_loss, minibatches, normalize
 from bench.registry import register_method
-
-LOG_2PI = math.log(2 * math.pi)
 
 
 @dataclass(frozen=True)
@@ -81,11 +79,6 @@ class NoiseNet(nn.Module):
         raw = torch.tanh(run_on_device(self.net, torch.cat([time_emb, obs], -1)))
         logvar = self.logvar_min + (self.logvar_max - self.logvar_min) * (raw + 1) / 2
         return torch.exp(0.5 * logvar).view(-1, *self.shape)
-
-
-def normal_logprob(x: torch.Tensor, mean: torch.Tensor, std: torch.Tensor) -> torch.Tensor:
-    """Elementwise log N(x; mean, std^2)."""
-    return -((x - mean) ** 2) / (2 * std**2) - torch.log(std) - 0.5 * LOG_2PI
 
 
 def decayed_max_std(iteration: int, total: int, min_std: float, max_std: float, hold: float, decay: float) -> float:

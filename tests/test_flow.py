@@ -222,7 +222,6 @@ def test_fpo_safeguards_change_nothing_at_theta_old_and_run():
         obs = torch.randn(12, ctx.policy_spec.obs_dim)
         with torch.no_grad():
             _, ex = method.rollout_step(obs)
-        ex = {k: v for k, v in ex.items()}
         loss, st = method.policy_loss(obs, ex, torch.randn(12), torch.arange(12))
         assert st["abs_log_ratio"] == 0.0 and st["clipfrac"] == 0.0 and torch.isfinite(loss)
         assert all(math.isfinite(v) for v in method.train_iteration().values())

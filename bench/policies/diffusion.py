@@ -19,7 +19,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from bench.policies.nets import DenoiserMLP, DenoiserUNet1D, run_on_device
+from bench.policies.nets import DenoiserMLP, DenoiserUNet1D, normal_logprob, run_on_device
 
 Kind = Literal["ddpm", "ddim", "sde", "ode"]
 
@@ -185,7 +185,7 @@ class DiffusionPolicy(nn.Module):
     def gaussian_logprob(self, x_next, mean, std, sc: SamplerConfig) -> torch.Tensor:
         """Reduced log N(x_next; mean, max(std, floor)^2) over executed steps: (B,)."""
         std = torch.clamp(std, min=sc.min_logprob_std)
-        lp = -((x_next - mean) ** 2) / (2 * std**2) - torch.log(std) - 0.5 * math.log(2 * math.pi)
+        lp = normal_logprob(x_next, mean, std)
         lp = lp.clamp(*sc.logprob_clip)[:, : self.act_steps]
         return lp.mean(dim=(1, 2)) if sc.logprob_reduce == "mean" else lp.sum(dim=(1, 2))
 

@@ -9,7 +9,7 @@ from typing import Literal
 import torch
 from torch import nn
 
-from bench.policies.nets import mlp, run_on_device
+from bench.policies.nets import mlp, normal_logprob, run_on_device
 
 
 @dataclass(frozen=True)
@@ -57,7 +57,7 @@ class GaussianPolicy(nn.Module):
         clamped to logprob_clip (DPPO's Gaussian: the clamp acts on the mean, not per element);
         `sum`: the joint log-density, unclamped (standard PPO)."""
         std = self.std() if std is None else std
-        lp = -((actions - mean) ** 2) / (2 * std**2) - torch.log(std) - 0.5 * math.log(2 * math.pi)
+        lp = normal_logprob(actions, mean, std)
         lp = lp[:, : self.act_steps]
         if reduce == "sum":
             return lp.sum(dim=(1, 2))

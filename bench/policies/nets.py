@@ -46,6 +46,14 @@ class MLP(nn.Sequential):
         return x
 
 
+LOG_2PI = math.log(2 * math.pi)
+
+
+def normal_logprob(x: torch.Tensor, mean: torch.Tensor, std: torch.Tensor) -> torch.Tensor:
+    """Elementwise log N(x; mean, std^2) (every family's per-element Gaussian log-density)."""
+    return -((x - mean) ** 2) / (2 * std**2) - torch.log(std) - 0.5 * LOG_2PI
+
+
 @functools.cache
 def _cuda_present() -> bool:
     return torch.cuda.is_available()
