@@ -168,6 +168,11 @@ def analyze(df: pd.DataFrame, reps: int, seed: int) -> dict:
     for grp in groups:
         lab = (grp.suite, grp.budget)
         agg = stats.interval_estimates(grp.matrices, reps=reps, seed=seed, label=lab)
+        starts = {m: np.array([[start_scores[tid[(grp.suite, grp.budget, t, m, s)]] for t in grp.tasks]
+                               for s in grp.seeds[m]]) for m in sorted(grp.matrices)}
+        start_agg = stats.interval_estimates(starts, ["iqm"], reps, seed, label=(*lab, "pretrained"))
+        gain_agg = stats.interval_estimates({m: grp.matrices[m] - starts[m] for m in starts}, ["iqm"], reps, seed,
+                                            label=(*lab, "improvement"))
         poi = stats.improvement_matrix(grp.matrices, reps=reps, seed=seed, label=lab)
         allv = np.concatenate([m.ravel() for m in grp.matrices.values()]) if grp.matrices else np.zeros(1)
         taus = np.linspace(min(0.0, np.floor(allv.min())), max(100.0, np.ceil(allv.max())), TAU_POINTS)
@@ -206,7 +211,8 @@ def analyze(df: pd.DataFrame, reps: int, seed: int) -> dict:
         per_task = pd.DataFrame(per_task)
         compute = {m: {k: float(v[k].mean()) for k in ("env_steps", "grad_steps", "nfe", "wall_s")}
                    for m, v in per_task.groupby("method")} if len(per_task) else {}
-        out["groups"].append({"group": grp, "aggregates": agg, "poi": poi, "taus": taus, "profiles": prof,
+        out["groups"].append({"group": grp, "aggregates": agg, "pretrained": start_agg, "improvement": gain_agg,
+                              "poi": poi, "taus": taus, "profiles": prof,
                               "efficiency": eff, "per_task": per_task, "task_curves": task_curves,
                               "ranks": _ranks(agg, grp.seeds), "compute": compute})
     out["groups"].sort(key=lambda r: (r["group"].suite != ALL_SUITES, r["group"].suite, r["group"].budget))
@@ -237,6 +243,9 @@ def long_rows(result: dict) -> list[dict]:
         for m, metrics in r["aggregates"].items():
             for name, (p, lo, hi) in metrics.items():
                 add(g, "aggregate", name, p, lo, hi, m, n_runs=len(g.seeds[m]), n_tasks=len(g.tasks))
+            for section in ("pretrained", "improvement"):
+                p, lo, hi = r[section][m]["iqm"]
+                add(g, f"aggregate_{section}", "iqm", p, lo, hi, m, n_runs=len(g.seeds[m]), n_tasks=len(g.tasks))
         for (a, b), (p, lo, hi) in sorted(r["poi"].items()):
             add(g, "probability_of_improvement", "P(method > versus)", p, lo, hi, a, b,
                 n_runs=len(g.seeds[a]), n_tasks=len(g.tasks))

@@ -48,12 +48,13 @@ def aggregate_table(r: dict) -> Table:
     comp = r["compute"]
     order = {m: int(ranks[m].lstrip("=")) if ranks[m] != analysis.UNRANKED else 10**6 for m in ranks}
     rows = [[(ranks[m], order[m]), m, str(len(g.tasks)), str(len(g.seeds[m])),
-             _ci(agg[m]["iqm"]), _ci(agg[m]["mean"]), _ci(agg[m]["median"]), _ci(agg[m]["optimality_gap"]),
+             _ci(r["pretrained"][m]["iqm"]), _ci(agg[m]["iqm"]), _ci(r["improvement"][m]["iqm"]),
+             _ci(agg[m]["mean"]), _ci(agg[m]["median"]), _ci(agg[m]["optimality_gap"]),
              _num(comp[m]["env_steps"], 0), _num(comp[m]["grad_steps"], 0), _num(comp[m]["nfe"], 0),
              _num(comp[m]["wall_s"], 0)]
             for m in names]
-    return ["rank (IQM)", "method", "tasks", "runs/task", "IQM", "mean", "median", "optimality gap",
-            "env steps/run", "optimizer steps/run", "NFE/run", "wall s/run"], rows
+    return ["rank (IQM)", "method", "tasks", "runs/task", "pretrained IQM", "IQM", "improvement IQM", "mean",
+            "median", "optimality gap", "env steps/run", "optimizer steps/run", "NFE/run", "wall s/run"], rows
 
 
 def task_table(r: dict) -> Table:
@@ -155,7 +156,9 @@ img{max-width:100%}figcaption{font-size:12px;color:#555}"""
 INTRO = ("Score: normalized score of each trial's final evaluation (not best-so-far), 0-100. Per (suite, budget), "
          "IQM, mean, median and optimality gap over a (runs x tasks) matrix per method, with 95% "
          "stratified-bootstrap CIs (runs resampled within each task). Ranks by IQM, only where the CIs "
-         "separate ('=k': CIs overlap; '-': one run per task, no interval, no rank). "
+         "separate ('=k': CIs overlap; '-': one run per task, no interval, no rank). Beside the final IQM: the "
+         "IQM of the same runs' pretrained scores (env step 0, the shared checkpoint) and of their improvements "
+         "(final - pretrained, per run). "
          "P(X > Y): Mann-Whitney U / (n m) averaged over tasks, ties count 1/2.")
 
 

@@ -195,3 +195,26 @@ def test_per_task_pretrained_score_and_improvement(toy):
             "per_task_improvement", "ci_high"] + 2e-9
     md = (toy["a"] / "leaderboard.md").read_text()
     assert "pretrained (step 0) [95% CI]" in md and "improvement [95% CI]" in md and "optimizer steps" in md
+
+
+def test_aggregate_pretrained_and_improvement_iqm(toy):
+    """The aggregate table's pretrained and improvement IQMs are the IQMs of the same runs' step-0 scores and of
+    final - step 0, over the seeds each method finished on every task (method01: seeds 0 and 2), computed here
+    from the rows with scipy's trimmed mean."""
+    from scipy.stats import trim_mean
+
+    csv = pd.read_csv(toy["a"] / "aggregates.csv")
+    doc = json.loads((toy["a"] / "aggregates.json").read_text())
+    ok = _toy_table().query("status == 'ok'").sort_values(["trial_id", "eval_index"])
+    first = ok.groupby("trial_id").head(1).set_index(["method", "seed", "task"])["normalized_score"]
+    last = ok.groupby("trial_id").tail(1).set_index(["method", "seed", "task"])["normalized_score"]
+    for method, seeds in doc["groups"][0]["seeds_used"].items():
+        keys = [(method, s, t) for s in seeds for t in ("task00", "task01")]
+        start, gain = first.loc[keys].to_numpy(), last.loc[keys].to_numpy() - first.loc[keys].to_numpy()
+        rows = csv[(csv["method"] == method) & (csv["metric"] == "iqm")].set_index("section")
+        assert rows.loc["aggregate_pretrained", "estimate"] == pytest.approx(trim_mean(start, 0.25))
+        assert rows.loc["aggregate_improvement", "estimate"] == pytest.approx(trim_mean(gain, 0.25))
+        lo, hi = rows.loc["aggregate_improvement", ["ci_low", "ci_high"]]
+        assert lo <= trim_mean(gain, 0.25) + 1e-9 <= hi + 2e-9 and lo < hi
+    agg = (toy["a"] / "leaderboard.md").read_text().split("### Aggregates")[1].split("\n\n")[1]
+    assert "| pretrained IQM | IQM | improvement IQM |" in agg
