@@ -27,6 +27,18 @@ def metric_bands(runs: list[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray,
     return grid, np.median(mat, axis=0), np.quantile(mat, 0.25, axis=0), np.quantile(mat, 0.75, axis=0)
 
 
+def metric_runs(curves: pd.DataFrame, name: str) -> list[tuple[np.ndarray, np.ndarray]]:
+    """One task's curve rows -> [(env_steps (P_i,), values (P_i,))] per trial, keeping the iterations where
+    the metric is reported (e.g. no policy loss during a critic warm-up, no KL on an iteration whose groups
+    were all degenerate); a trial that never reports it is left out."""
+    out = []
+    for _, g in curves.groupby("trial_id", sort=True):
+        keep = g[name].notna().to_numpy()
+        if keep.any():
+            out.append((g["env_steps"].to_numpy(np.float64)[keep], g[name].to_numpy(np.float64)[keep]))
+    return out
+
+
 def metric_names(curves: pd.DataFrame) -> list[str]:
     extra = [c for c in curves.columns if c not in CURVE_COLUMNS and curves[c].notna().any()]
     return sorted(extra) + ["nfe", "grad_steps"]
@@ -46,17 +58,17 @@ def figure(curves: pd.DataFrame, title: str):
     for k, name in enumerate(names):
         ax = fig.add_subplot(math.ceil(n / ncol), ncol, k + 1)
         for task in tasks:
-            runs = [(g["env_steps"].to_numpy(np.float64), g[name].to_numpy(np.float64))
-                    for _, g in curves[curves["task"] == task].groupby("trial_id", sort=True)
-                    if g[name].notna().all()]
+            runs = metric_runs(curves[curves["task"] == task], name)
             if not runs:
                 continue
             grid, med, lo, hi = metric_bands(runs)
-            ax.plot(grid, med, color=cols[task], label=f"{task} ({len(runs)} runs)")
+            ax.plot(grid, med, color=cols[task], label=f"{task} ({len(runs)} run{'' if len(runs) == 1 else 's'})")
             ax.fill_between(grid, lo, hi, color=cols[task], alpha=0.2, linewidth=0)
         ax.set_title(name)
         ax.set_xlabel("env steps")
-    fig.axes[0].legend(fontsize=7)
+    labelled = [ax for ax in fig.axes if ax.get_legend_handles_labels()[0]]
+    if labelled:
+        labelled[0].legend(fontsize=7)
     fig.suptitle(f"{title}: median across seeds, IQR shaded")
     return fig
 

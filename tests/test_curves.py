@@ -79,6 +79,22 @@ def test_metric_bands_are_median_and_quartiles_across_runs():
     assert np.all(med == 3.0) and np.all(lo == 2.0) and np.all(hi == 4.0)
 
 
+def test_metric_runs_keep_every_reported_iteration():
+    """A metric missing on some iterations (a warm-up, a degenerate iteration) still plots from the others;
+    a trial that never reports it is left out."""
+    import numpy as np
+
+    from bench.diagnostics import metric_runs
+
+    nan = float("nan")
+    curves = pd.DataFrame({"trial_id": ["a"] * 3 + ["b"] * 3 + ["c"] * 2, "env_steps": [1, 2, 3, 1, 2, 3, 1, 2],
+                           "pg_loss": [nan, 0.5, 0.25, 1.0, nan, 2.0, nan, nan]})
+    runs = metric_runs(curves, "pg_loss")
+    assert len(runs) == 2
+    assert np.array_equal(runs[0][0], [2, 3]) and np.array_equal(runs[0][1], [0.5, 0.25])
+    assert np.array_equal(runs[1][0], [1, 3]) and np.array_equal(runs[1][1], [1.0, 2.0])
+
+
 def test_report_writes_a_diagnostics_page_per_suite_and_method(tmp_path):
     results, out = tmp_path / "r", tmp_path / "rep"
     assert main(SWEEP + ["--results", str(results)]) == 0
