@@ -57,6 +57,27 @@ def aggregate_table(r: dict) -> Table:
             "median", "optimality gap", "env steps/run", "optimizer steps/run", "NFE/run", "wall s/run"], rows
 
 
+def headline_table(result: dict) -> Table:
+    """One row per method, one column per (suite, budget) group: final IQM [95% CI], its rank and runs per task
+    ('not in the aggregates' where the method lacks a run on some task of the group)."""
+    groups = result["groups"]
+    methods = sorted({m for r in groups for m in r["group"].methods})
+    rows = []
+    for m in methods:
+        row: list[Cell] = [m]
+        for r in groups:
+            if m in r["aggregates"]:
+                p, lo, hi = r["aggregates"][m]["iqm"]
+                row.append((f"{p:.1f} [{lo:.1f}, {hi:.1f}] rank {r['ranks'][m]}, {len(r['group'].seeds[m])} "
+                            f"run(s)/task", p))
+            else:
+                row.append("not in the aggregates")
+        rows.append(row)
+    first = groups[0]["aggregates"] if groups else {}
+    rows.sort(key=lambda row: (-first[row[0]]["iqm"][0] if row[0] in first else math.inf, row[0]))
+    return ["method"] + [r["group"].label for r in groups], rows
+
+
 def task_table(r: dict) -> Table:
     rows = [[d["task"], d["method"], str(d["seeds"]), _ci((d["start"], d["start_low"], d["start_high"])),
              _ci((d["score"], d["ci_low"], d["ci_high"])),
@@ -165,6 +186,10 @@ INTRO = ("Score: normalized score of each trial's final evaluation (not best-so-
 def _sections(df: pd.DataFrame, result: dict, figs: dict[str, dict[str, tuple[bytes, bytes]]]) -> list[tuple]:
     """The report as (kind, payload) items: ("h2"|"h3"|"p", text), ("table", Table, id), ("figs", [(name, png)])."""
     out: list[tuple] = []
+    if result["groups"]:
+        out += [("h2", "Headline: final IQM per suite"),
+                ("p", "Each group's final-score IQM with its 95% CI and rank (details in its section below)."),
+                ("table", headline_table(result), "headline")]
     for i, r in enumerate(result["groups"]):
         g = r["group"]
         out.append(("h2", f"{g.label}"))

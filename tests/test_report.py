@@ -218,3 +218,20 @@ def test_aggregate_pretrained_and_improvement_iqm(toy):
         assert lo <= trim_mean(gain, 0.25) + 1e-9 <= hi + 2e-9 and lo < hi
     agg = (toy["a"] / "leaderboard.md").read_text().split("### Aggregates")[1].split("\n\n")[1]
     assert "| pretrained IQM | IQM | improvement IQM |" in agg
+
+
+def test_headline_table_has_every_group_and_method(toy):
+    """The headline opens the report: a column per (suite, budget) group, a row per method, each cell the
+    group's final IQM with its CI; a method missing a task of the group says so instead of a number."""
+    doc = json.loads((toy["a"] / "aggregates.json").read_text())
+    csv = pd.read_csv(toy["a"] / "aggregates.csv")
+    md = (toy["a"] / "leaderboard.md").read_text()
+    head = md.split("## Headline: final IQM per suite")[1].split("\n## ")[0]
+    lines = [ln for ln in head.splitlines() if ln.startswith("| ")]
+    assert lines[0] == "| method | " + " | ".join(f"{g['suite']} / {g['budget']}" for g in doc["groups"]) + " |"
+    cells = {ln.split(" | ")[0][2:]: ln for ln in lines[1:]}
+    assert set(cells) == {"method00", "method01", "method02", "method_partial"}
+    assert "not in the aggregates" in cells["method_partial"]
+    for m in ("method00", "method01", "method02"):
+        row = csv[(csv["section"] == "aggregate") & (csv["metric"] == "iqm") & (csv["method"] == m)].iloc[0]
+        assert f"{row['estimate']:.1f} [{row['ci_low']:.1f}, {row['ci_high']:.1f}]" in cells[m]
