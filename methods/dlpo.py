@@ -49,6 +49,7 @@ class DLPOConfig:
     pg: Literal["ppo", "reinforce"] = "ppo"
     clip: float = 0.01  # PPO clip; matches the mean log-prob reduction (~0.2 with "sum")
     logprob_reduce: Literal["mean", "sum"] = "mean"
+    ddim_eps: Literal["from_x0", "raw"] = "from_x0"  # DDIM direction term: noise implied by the clamped x0 (DPPO)
     alpha: float = 1.0  # weight of the reward (policy-gradient) term; the paper's alpha = 1
     demo_coef: float = 0.01  # the paper's beta, weight of the denoising term (paper: 1; docs/methods.md: why 0.01)
     penalty_mode: Literal["additive", "reward_shaping"] = "additive"
@@ -72,12 +73,14 @@ class DLPO(GroupPGMethod):
     Config = DLPOConfig
     transient = (*GroupPGMethod.transient, "demos")  # the training split of the cached demos
     hash_aliases = {"demo_coef": "beta"}  # first published as `beta`, now only GRPO's and MixGRPO's KL weight
+    later_defaults = {"ddim_eps": "from_x0"}  # added later; its default ddpm sampler never reads it
     policy_family = "diffusion"
     def __init__(self, cfg: DLPOConfig, ctx):
         super().__init__(cfg, ctx)
         self.actor = ctx.policy
         self.sampler = SamplerConfig(cfg.sampler, cfg.sampler_steps, cfg.eta, cfg.min_sampling_std,
-                                     cfg.min_logprob_std, logprob_reduce=cfg.logprob_reduce)
+                                     cfg.min_logprob_std, logprob_reduce=cfg.logprob_reduce,
+                                     ddim_eps=cfg.ddim_eps)
         self.ts = self.actor.timesteps(self.sampler)
         self.opt = torch.optim.Adam(self.actor.net.parameters(), lr=cfg.actor_lr)
         # (obs, chunks) of the demonstrations, kept in a tuple: derived data, not checkpointed state

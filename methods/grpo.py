@@ -34,6 +34,7 @@ class GRPOConfig:
     score: Literal["auto", "return", "success", "success+return"] = "auto"  # auto: the suite's score rule
     clip: float = 0.01  # matches the mean reduction of log-probs (use ~0.2 with "sum")
     logprob_reduce: Literal["mean", "sum"] = "mean"
+    ddim_eps: Literal["from_x0", "raw"] = "from_x0"  # DDIM direction term: noise implied by the clamped x0 (DPPO)
     timestep_fraction: float = 1.0  # random subset of stochastic steps trained per sample (DanceGRPO: 0.6)
     beta: float = 0.01  # KL weight (Flow-GRPO 0.01-0.04); 0 disables it
     kl_to: Literal["reference", "old"] = "reference"  # KL to the frozen pretrained policy, or to the rollout policy
@@ -56,7 +57,8 @@ class GRPO(GroupPGMethod):
         self.actor = ctx.policy
         self.reference = self.actor.frozen_copy() if cfg.beta > 0 and cfg.kl_to == "reference" else None
         self.sampler = SamplerConfig(cfg.sampler, cfg.sampler_steps, cfg.eta, cfg.min_sampling_std,
-                                     cfg.min_logprob_std, logprob_reduce=cfg.logprob_reduce)
+                                     cfg.min_logprob_std, logprob_reduce=cfg.logprob_reduce,
+                                     ddim_eps=cfg.ddim_eps)
         self.opt = torch.optim.Adam(self.actor.net.parameters(), lr=cfg.actor_lr)
         self.start_groups()
 

@@ -86,7 +86,7 @@ class MixGRPO(GRPO):
 
     def eval_sampler_config(self):
         """The sampler it fine-tunes outside the window: the deterministic ODE over all steps."""
-        return SamplerConfig("ode", self.cfg.sampler_steps)
+        return SamplerConfig("ode", self.cfg.sampler_steps, ddim_eps=self.cfg.ddim_eps)
 
     def sampling_plan(self):
         cfg = self.cfg

@@ -46,6 +46,7 @@ class NCDPOConfig:
     gae_lambda: float = 0.95
     clip: float = 0.1  # one ratio per env step carries the whole chain's change (DPPO: 0.01 per step)
     logprob_reduce: Literal["mean", "sum"] = "mean"
+    ddim_eps: Literal["from_x0", "raw"] = "from_x0"  # DDIM direction term: noise implied by the clamped x0 (DPPO)
     vf_coef: float = 0.5
     target_kl: float | None = 1.0
     max_grad_norm: float | None = 1.0  # the graph through K steps can produce large gradients
@@ -59,6 +60,7 @@ class NCDPOConfig:
 @register_method("ncdpo")
 class NCDPO(OnPolicyMethod):
     Config = NCDPOConfig
+    later_defaults = {"ddim_eps": "from_x0"}  # added later; its default ddpm sampler never reads it
     policy_family = "diffusion"
     presets = {
         "manipulation": {"n_envs": 50, "gamma": 0.999, "batch_size": 7_500, "update_epochs": 10,
@@ -71,7 +73,8 @@ class NCDPO(OnPolicyMethod):
             raise ValueError(f"micro_batch must be >= 1, got {cfg.micro_batch}")
         self.actor = ctx.policy
         self.sampler = SamplerConfig(cfg.sampler, cfg.sampler_steps, cfg.eta, cfg.min_sampling_std,
-                                     cfg.min_logprob_std, logprob_reduce=cfg.logprob_reduce)
+                                     cfg.min_logprob_std, logprob_reduce=cfg.logprob_reduce,
+                                     ddim_eps=cfg.ddim_eps)
         self.ts = self.actor.timesteps(self.sampler)
         self.critic = Critic(ctx.policy_spec.obs_dim, cfg.critic_dims)
         self.actor_opt = torch.optim.Adam(self.actor.net.parameters(), lr=cfg.actor_lr)

@@ -41,6 +41,7 @@ class NeighborGRPOConfig:
     update_epochs: int = 2
     batch_size: int = 1024  # (anchor, step) items per minibatch
     max_grad_norm: float | None = 1.0
+    ddim_eps: Literal["from_x0", "raw"] = "from_x0"  # ODE step direction term: noise implied by the clamped x0 (DPPO)
 
 
 def perturbed_noise(base: torch.Tensor, group_size: int, sigma: float, generator=None) -> torch.Tensor:
@@ -65,7 +66,7 @@ class NeighborGRPO(GroupPGMethod):
     def __init__(self, cfg, ctx):
         super().__init__(cfg, ctx)
         self.actor = ctx.policy
-        self.sampler = SamplerConfig("ode", cfg.sampler_steps)
+        self.sampler = SamplerConfig("ode", cfg.sampler_steps, ddim_eps=cfg.ddim_eps)
         self.ts = self.actor.timesteps(self.sampler)
         self.opt = torch.optim.Adam(self.actor.net.parameters(), lr=cfg.actor_lr)
         self.start_groups()

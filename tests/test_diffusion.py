@@ -48,20 +48,39 @@ def test_ddpm_step_equals_diffusers(t):
 
 @pytest.mark.parametrize("eta", [0.0, 0.5, 1.0])
 @pytest.mark.parametrize("n_steps", [20, 5])
-def test_ddim_step_equals_diffusers(eta, n_steps):
+@pytest.mark.parametrize("eps_from_x0", [True, False])
+def test_ddim_step_equals_diffusers(eta, n_steps, eps_from_x0):
+    """Both direction terms against diffusers: the noise implied by the clamped x0 (use_clipped_model_output,
+    DPPO's DDIM) and the network's own noise (diffusers' default); x0 is clamped on some elements."""
     betas = cosine_betas(K)
     sch = DDIMScheduler(num_train_timesteps=K, trained_betas=betas.tolist(), clip_sample=True,
                         set_alpha_to_one=True, prediction_type="epsilon")
     sch.set_timesteps(n_steps)
     ab = sch.alphas_cumprod
+    clamped = 0
     for t in sch.timesteps.tolist():
         t_prev = t - K // n_steps
         g = torch.Generator().manual_seed(t)
-        x, eps = torch.randn(6, 4, 2, generator=g), torch.randn(6, 4, 2, generator=g)
-        theirs = sch.step(eps, t, x, eta=eta, generator=torch.Generator().manual_seed(7)).prev_sample
-        mean, std = ddim_step(x, eps, ab[t], _ab(t_prev, ab), eta)
+        x, eps = torch.randn(6, 4, 2, generator=g) * 1.5, torch.randn(6, 4, 2, generator=g)
+        clamped += int(((x - (1 - ab[t]).sqrt() * eps) / ab[t].sqrt()).abs().gt(1).sum())
+        theirs = sch.step(eps, t, x, eta=eta, use_clipped_model_output=eps_from_x0,
+                          generator=torch.Generator().manual_seed(7)).prev_sample
+        mean, std = ddim_step(x, eps, ab[t], _ab(t_prev, ab), eta, eps_from_x0=eps_from_x0)
         ours = mean + std * torch.randn(x.shape, generator=torch.Generator().manual_seed(7)) if eta > 0 else mean
         torch.testing.assert_close(ours, theirs, rtol=1e-5, atol=1e-5)
+    assert clamped > 0
+
+
+def test_ddim_direction_terms_differ_where_x0_is_clamped():
+    ab_t, ab_prev = torch.tensor(0.5), torch.tensor(0.9)
+    x = torch.tensor([0.1, 3.0, -3.0])  # x0_hat = (x - sqrt(0.5) * 0.2) / sqrt(0.5): inside, above, below [-1, 1]
+    eps = torch.full((3,), 0.2)
+    a, _ = ddim_step(x, eps, ab_t, ab_prev, 0.0, eps_from_x0=True)
+    b, _ = ddim_step(x, eps, ab_t, ab_prev, 0.0, eps_from_x0=False)
+    torch.testing.assert_close(a[0], b[0])  # the same up to rounding (the implied noise is recomputed)
+    assert ((a[1:] - b[1:]).abs() > 0.1).all()
+    implied = (x[1] - ab_t.sqrt() * 1.0) / (1 - ab_t).sqrt()  # the noise that x0 = 1 implies
+    torch.testing.assert_close(a[1], ab_prev.sqrt() * 1.0 + (1 - ab_prev).sqrt() * implied)
 
 
 def _policy(act_steps=3, seed=0):

@@ -149,3 +149,15 @@ def test_neighbor_rollouts_are_deterministic_ode_maps_of_the_perturbed_noise():
                             record_logprob=False)
     assert len(torch.unique(c.actions.flatten(1), dim=0)) == len(obs)  # perturbed members differ
     ctx.env.close()
+
+
+@pytest.mark.parametrize("method", ["grpo", "mix_grpo", "neighbor_grpo", "dlpo", "ncdpo"])
+@pytest.mark.parametrize("mode", ["from_x0", "raw"])
+def test_ddim_direction_term_reaches_the_rollout_and_evaluation_samplers(method, mode):
+    """`ddim_eps` (the DDIM/ODE direction term) is what the method's rollout sampler and, for the ODE-evaluated
+    methods, its evaluation sampler use; the default is the noise implied by the clamped x0 (DPPO's DDIM)."""
+    over = () if mode == "from_x0" else (("ddim_eps", "raw"),)
+    m, _ = build_method(TrialSpec("toy", "reach", method, 0, "smoke", over))
+    assert m.sampler.ddim_eps == mode
+    if method in ("mix_grpo", "neighbor_grpo"):
+        assert m.eval_parts().sampler.kind == "ode" and m.eval_parts().sampler.ddim_eps == mode

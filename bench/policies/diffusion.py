@@ -45,9 +45,14 @@ def ddpm_step(x, eps, ab_t, ab_prev, clamp: bool = True):
     return mean, torch.sqrt(torch.clamp(var, min=1e-20))
 
 
-def ddim_step(x, eps, ab_t, ab_prev, eta, clamp: bool = True):
-    """DDIM with eta (0 = ODE): returns (mean, std)."""
+def ddim_step(x, eps, ab_t, ab_prev, eta, clamp: bool = True, eps_from_x0: bool = True):
+    """DDIM with eta (0 = ODE): returns (mean, std). eps_from_x0: the direction term uses the noise implied
+    by the clamped x0_hat, eps' = (x - sqrt(ab_t) x0_hat) / sqrt(1 - ab_t), so both terms describe one
+    consistent x0 (DPPO's DDIM; diffusers' use_clipped_model_output=True); False keeps the network's eps
+    (diffusers' default). They differ only where x0_hat was clamped."""
     x0 = predict_x0(x, eps, ab_t, clamp)
+    if clamp and eps_from_x0:
+        eps = (x - torch.sqrt(ab_t) * x0) / torch.sqrt(1 - ab_t)
     std = eta * torch.sqrt((1 - ab_prev) / (1 - ab_t) * (1 - ab_t / ab_prev))
     mean = torch.sqrt(ab_prev) * x0 + torch.sqrt(torch.clamp(1 - ab_prev - std**2, min=0)) * eps
     return mean, std
@@ -70,6 +75,7 @@ class SamplerConfig:
     noise_clip: float = 3.0
     logprob_clip: tuple[float, float] = (-5.0, 2.0)  # per element
     logprob_reduce: Literal["mean", "sum"] = "mean"  # over (act_steps x act_dim)
+    ddim_eps: Literal["from_x0", "raw"] = "from_x0"  # ddim / ode direction term (`ddim_step`'s eps_from_x0)
 
 
 @dataclass
@@ -170,11 +176,11 @@ class DiffusionPolicy(nn.Module):
             det_mean = mean
         elif sc.kind == "sde":
             mean, std = sde_step(x, eps, ab_t, ab_prev)
-            det_mean, _ = ddim_step(x, eps, ab_t, ab_prev, 0.0, self.cfg.clamp_x0)
+            det_mean, _ = ddim_step(x, eps, ab_t, ab_prev, 0.0, self.cfg.clamp_x0, sc.ddim_eps == "from_x0")
         else:
             eta = 0.0 if sc.kind == "ode" else sc.eta
-            mean, std = ddim_step(x, eps, ab_t, ab_prev, eta, self.cfg.clamp_x0)
-            det_mean, _ = ddim_step(x, eps, ab_t, ab_prev, 0.0, self.cfg.clamp_x0)
+            mean, std = ddim_step(x, eps, ab_t, ab_prev, eta, self.cfg.clamp_x0, sc.ddim_eps == "from_x0")
+            det_mean, _ = ddim_step(x, eps, ab_t, ab_prev, 0.0, self.cfg.clamp_x0, sc.ddim_eps == "from_x0")
         if stochastic is not True:
             stoch = torch.as_tensor(stochastic, device=x.device)
             stoch = stoch.view(-1, 1, 1) if stoch.dim() else stoch
