@@ -91,8 +91,9 @@ class DPPO(OnPolicyMethod):
         self.discount = denoise_discount(Kp, cfg.gamma_denoise)
 
     def eval_parts(self):
-        """Evaluation samples like the rollouts (its std floors, the frozen copy's early steps) without noise
-        at the last step."""
+        """Evaluation runs the rollouts' DDPM chain (the frozen copy's early steps included) in eval mode: the
+        natural std floored at 1e-3, not at min_sampling_std, and no noise at the last step (the reference's
+        deterministic=True)."""
         return EvalParts(self.sampler, self.frozen, self.n_frozen)
 
     def rollout_step(self, obs):
