@@ -290,6 +290,8 @@ def test_renamed_config_fields_keep_their_published_hash():
     assert method_cls.hash_aliases == {"demo_coef": "beta"} and not hasattr(cfg, "beta")
     fields_ = asdict(cfg)
     fields_["beta"] = fields_.pop("demo_coef")
+    for name in method_cls.later_defaults:  # options added after publication (at their defaults here)
+        fields_.pop(name)
     published = stable_hash({"method": fields_, "policy": settings.as_key("diffusion"), "budget": asdict(budget),
                              "spec": asdict(settings.chunk.apply(suite.spec("bandit")))})
     assert config_hash(spec) == published
