@@ -49,7 +49,7 @@ def ddim_step(x, eps, ab_t, ab_prev, eta, clamp: bool = True, eps_from_x0: bool 
     """DDIM with eta (0 = ODE): returns (mean, std). eps_from_x0: the direction term uses the noise implied
     by the clamped x0_hat, eps' = (x - sqrt(ab_t) x0_hat) / sqrt(1 - ab_t), so both terms describe one
     consistent x0 (DPPO's DDIM; diffusers' use_clipped_model_output=True); False keeps the network's eps
-    (diffusers' default). They differ only where x0_hat was clamped."""
+    (diffusers' default). Beyond rounding they differ only where x0_hat was clamped."""
     x0 = predict_x0(x, eps, ab_t, clamp)
     if clamp and eps_from_x0:
         eps = (x - torch.sqrt(ab_t) * x0) / torch.sqrt(1 - ab_t)
@@ -171,17 +171,15 @@ class DiffusionPolicy(nn.Module):
         eps = self.eps(x, t, obs, net)
         ab_t = self.alphas_cumprod[t].view(-1, 1, 1)
         ab_prev = self.alphas_cumprod[t_prev].view(-1, 1, 1)
+        clamp, from_x0 = self.cfg.clamp_x0, sc.ddim_eps == "from_x0"
         if sc.kind == "ddpm":
-            mean, std = ddpm_step(x, eps, ab_t, ab_prev, self.cfg.clamp_x0)
-            det_mean = mean
+            mean, std = ddpm_step(x, eps, ab_t, ab_prev, clamp)
         elif sc.kind == "sde":
             mean, std = sde_step(x, eps, ab_t, ab_prev)
-            det_mean, _ = ddim_step(x, eps, ab_t, ab_prev, 0.0, self.cfg.clamp_x0, sc.ddim_eps == "from_x0")
         else:
-            eta = 0.0 if sc.kind == "ode" else sc.eta
-            mean, std = ddim_step(x, eps, ab_t, ab_prev, eta, self.cfg.clamp_x0, sc.ddim_eps == "from_x0")
-            det_mean, _ = ddim_step(x, eps, ab_t, ab_prev, 0.0, self.cfg.clamp_x0, sc.ddim_eps == "from_x0")
-        if stochastic is not True:
+            mean, std = ddim_step(x, eps, ab_t, ab_prev, 0.0 if sc.kind == "ode" else sc.eta, clamp, from_x0)
+        if stochastic is not True:  # deterministic steps take DDPM's mean, else the ODE's (DDIM eta = 0)
+            det_mean = mean if sc.kind in ("ddpm", "ode") else ddim_step(x, eps, ab_t, ab_prev, 0.0, clamp, from_x0)[0]
             stoch = torch.as_tensor(stochastic, device=x.device)
             stoch = stoch.view(-1, 1, 1) if stoch.dim() else stoch
             mean = torch.where(stoch, mean, det_mean)
