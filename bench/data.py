@@ -32,6 +32,25 @@ class Episode:
         return len(self.actions)
 
 
+def noisy_expert_episode(obs: np.ndarray, step: Callable, expert_action: Callable[[np.ndarray], np.ndarray],
+                         rng: np.random.Generator, noise_std: float, horizon: int, success_tail: int) -> Episode:
+    """One demonstration from `obs`: each action is expert_action(obs) (act_dim,) plus N(0, noise_std^2)
+    noise, clipped to [-1, 1]; `step(a)` is a Gymnasium step whose info carries "success". The episode
+    ends at `horizon` steps or `success_tail` steps after its first success (the success is kept in view)."""
+    O, A, R, first = [], [], [], None
+    for t in range(horizon):
+        a = expert_action(obs)
+        a = np.clip(a + rng.normal(0.0, noise_std, a.shape[-1]), -1.0, 1.0)
+        O.append(obs), A.append(a)
+        obs, r, _, _, info = step(a)
+        R.append(float(r))
+        if first is None and info["success"]:
+            first = t
+        if first is not None and t >= first + success_tail:
+            break
+    return Episode(np.array(O), np.array(A), np.array(R), False, first is not None)
+
+
 def cache_dir() -> Path:
     """Demos and checkpoints live outside the repository: $DIFFRL_BENCH_CACHE or ~/.cache/diffrl-bench."""
     root = os.environ.get("DIFFRL_BENCH_CACHE") or os.path.join(os.path.expanduser("~"), ".cache", "diffrl-bench")

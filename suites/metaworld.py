@@ -19,7 +19,7 @@ from functools import cache
 import numpy as np
 
 from bench.config import Budget
-from bench.data import Episode
+from bench.data import noisy_expert_episode
 from bench.registry import register_suite
 from bench.snapshot import gym_mujoco_restore, gym_mujoco_snapshot
 from bench.suite import EnvSpec, GymChunkVecEnv, Suite, preserved_global_rng
@@ -189,16 +189,7 @@ class MetaWorldSuite(Suite):
             out = []
             for state_id in rng.integers(0, 2**31 - 1, n_episodes):
                 obs = reset_to(env, tasks, int(state_id))
-                O, A, R, first = [], [], [], None
-                for t in range(HORIZON):
-                    a = np.clip(expert.get_action(obs) + rng.normal(0.0, NOISE_STD, 4), -1.0, 1.0)
-                    O.append(obs), A.append(a)
-                    obs, r, _, _, info = env.step(a)
-                    R.append(float(r))
-                    if first is None and info["success"]:
-                        first = t
-                    if first is not None and t >= first + SUCCESS_TAIL:
-                        break
-                out.append(Episode(np.array(O), np.array(A), np.array(R), False, first is not None))
+                out.append(noisy_expert_episode(obs, env.step, expert.get_action, rng, NOISE_STD, HORIZON,
+                                                SUCCESS_TAIL))
             env.close()
         return out

@@ -24,7 +24,7 @@ from dataclasses import replace
 import numpy as np
 
 from bench.config import Budget
-from bench.data import Episode
+from bench.data import noisy_expert_episode
 from bench.registry import register_suite
 from bench.snapshot import mj_restore, mj_state, object_state, restore_object
 from bench.suite import EnvSpec, GymChunkVecEnv, Suite, preserved_global_rng
@@ -212,18 +212,9 @@ class RobosuiteSuite(Suite):
             out = []
             for state_id in rng.integers(0, 2**31 - 1, n_episodes):
                 obs = env.reset_to(int(state_id))
-                expert = ScriptedExpert(task, env.env)
-                O, A, R, first = [], [], [], None
-                for t in range(horizon):
-                    a = np.clip(expert.act(env.raw) + rng.normal(0.0, NOISE_STD, 7), -1.0, 1.0)
-                    O.append(obs), A.append(a)
-                    obs, r, _, _, info = env.step(a)
-                    R.append(r)
-                    if first is None and info["success"]:
-                        first = t
-                    if first is not None and t >= first + SUCCESS_TAIL:
-                        break
-                out.append(Episode(np.array(O), np.array(A), np.array(R), False, first is not None))
+                expert = ScriptedExpert(task, env.env)  # acts on the simulator's state, not the observation
+                out.append(noisy_expert_episode(obs, env.step, lambda _obs, ex=expert: ex.act(env.raw), rng, NOISE_STD,
+                                                horizon, SUCCESS_TAIL))
             env.close()
         return out
 

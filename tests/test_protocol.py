@@ -12,7 +12,7 @@ import torch
 
 import bench.trial as trial_mod
 from bench.config import BUDGETS
-from bench.data import Normalizer
+from bench.data import Normalizer, noisy_expert_episode
 from bench.groups import budget_plan
 from bench.rollout import StepCollector, evaluate
 from bench.suite import ChunkStep, ChunkVecEnv, EnvSpec, GymChunkVecEnv
@@ -159,6 +159,28 @@ def test_ending_evaluation_episodes_at_first_success_keeps_every_success():
     (_, s0, n0), (_, s1, n1) = runs[False], runs[True]
     assert 0 < s0.mean() < 1 and np.array_equal(s0, s1)
     assert n1 < n0 == 40 * 20
+
+
+def test_demonstrations_end_a_success_tail_after_the_first_success_with_clipped_noisy_actions():
+    """The obs before each action is recorded; noise is drawn per step from the given generator; the
+    episode keeps `success_tail` steps after its first success, or runs to the horizon without one."""
+    def run(success_at, horizon=20):
+        t = {"n": 0}
+
+        def step(a):
+            t["n"] += 1
+            return np.full(3, float(t["n"])), 1.0, False, False, {"success": t["n"] - 1 >= success_at}
+
+        return noisy_expert_episode(np.zeros(3), step, lambda obs: np.full(2, 0.9), np.random.default_rng(0),
+                                    0.5, horizon, success_tail=3)
+
+    ep = run(success_at=4)
+    assert ep.success and not ep.terminated and len(ep) == 4 + 3 + 1
+    assert np.array_equal(ep.observations[:, 0], np.arange(8.0))
+    noise = np.random.default_rng(0).normal(0.0, 0.5, (8, 2))
+    assert np.array_equal(ep.actions, np.clip(0.9 + noise, -1.0, 1.0)) and ep.actions.max() == 1.0
+    miss = run(success_at=99)
+    assert not miss.success and len(miss) == 20 and miss.rewards.sum() == 20
 
 
 def test_corrupt_cache_entries_are_rebuilt_with_the_same_bits(tmp_path, monkeypatch, capfd):
