@@ -1,0 +1,39 @@
+"""scripts/leaderboard_tables.py: the README's per-task tables from results rows."""
+
+import importlib.util
+from pathlib import Path
+
+import pandas as pd
+
+_spec = importlib.util.spec_from_file_location("leaderboard_tables",
+                                               Path(__file__).parents[1] / "scripts/leaderboard_tables.py")
+leaderboard_tables = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(leaderboard_tables)
+
+
+def _trial(suite, task, method, seed, start, final, finished, chash="h1", nfe=800.0, steps=100.0):
+    tid = f"{suite}-{task}-{method}-{seed}-{chash}"
+    return [{"suite": suite, "budget": "quick", "task": task, "method": method, "seed": seed, "config_hash": chash,
+             "trial_id": tid, "status": "ok", "eval_index": i, "env_steps": 100.0 * i, "nfe": nfe * i,
+             "grad_steps": steps * i, "normalized_score": score, "eval_sampler": "ddpm", "finished_at": finished}
+            for i, score in enumerate([start, (start + final) / 2, final])]
+
+
+def test_cells_average_finished_seeds_and_count_only_each_seeds_latest_trial():
+    rows = (_trial("metaworld", "push-v3", "grpo", 0, 10, 30, "2026-01-01")
+            + _trial("metaworld", "push-v3", "grpo", 1, 20, 50, "2026-01-02")
+            + _trial("metaworld", "push-v3", "grpo", 1, 0, 0, "2026-01-01", chash="old")  # superseded
+            + _trial("metaworld", "reach-v3", "grpo", 0, 40, 20, "2026-01-01", nfe=400.0, steps=50.0)
+            + _trial("gym", "hopper", "dppo", 0, 5, 9, "2026-01-01"))
+    c = leaderboard_tables.cells(pd.DataFrame(rows)).set_index(["suite", "task", "method"])
+    push = c.loc[("metaworld", "push-v3", "grpo")]
+    assert (push["start"], push["final"], push["seeds"]) == (15, 40, 2)
+    assert push["grad_steps"] == 200 and push["nfe_per_step"] == 8.0
+
+    md = leaderboard_tables.table(c.reset_index(), ["metaworld", "gym"])
+    lines = md.splitlines()
+    assert lines[0] == "Seeds per cell: 1, or as bracketed."
+    assert lines[2].split(" | ")[2:5] == ["push-v3", "reach-v3", "hopper"]
+    dppo, grpo = lines[4], lines[5]
+    assert grpo == "| grpo | ddpm | 15 -> 40 (2) | 40 -> 20 | not yet | 150 | 6.0 | - | - |"
+    assert dppo == "| dppo | ddpm | not yet | not yet | 5 -> 9 | - | - | 200 | 8.0 |"
