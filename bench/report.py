@@ -176,8 +176,10 @@ tbody tr:nth-child(even){background:#f8f8f8}figure{display:inline-block;margin:.
 img{max-width:100%}figcaption{font-size:12px;color:#555}"""
 INTRO = ("Score: normalized score of each trial's final evaluation (not best-so-far), 0-100. Per (suite, budget), "
          "IQM, mean, median and optimality gap over a (runs x tasks) matrix per method, with 95% "
-         "stratified-bootstrap CIs (runs resampled within each task). Ranks by IQM, only where the CIs "
-         "separate ('=k': CIs overlap; '-': one run per task, no interval, no rank). Beside the final IQM: the "
+         "stratified-bootstrap CIs (runs resampled within each task). Rank = 1 + the number of methods whose IQM CI "
+         "lies entirely above the method's own ('=k': shared; overlap is not transitive, so two overlapping "
+         "methods differ in rank only where a third separates from one of them; '-': one run per task, no "
+         "interval, no rank). Beside the final IQM: the "
          "IQM of the same runs' pretrained scores (env step 0, the shared checkpoint) and of their improvements "
          "(final - pretrained, per run). "
          "P(X > Y): Mann-Whitney U / (n m) averaged over tasks, ties count 1/2.")
