@@ -154,6 +154,11 @@ def with_overall(df: pd.DataFrame) -> pd.DataFrame:
     return pd.concat(parts, ignore_index=True) if len(parts) > 1 else df
 
 
+def samplers(rows: pd.DataFrame) -> str:
+    """The evaluation sampler(s) the rows' trials were scored with (a method's own, e.g. "ode"), joined."""
+    return ", ".join(sorted(rows["eval_sampler"].dropna().astype(str).unique())) or "?"
+
+
 def analyze(df: pd.DataFrame, reps: int, seed: int) -> dict:
     """Everything the report shows, as plain tables and arrays."""
     df = with_overall(df)
@@ -204,12 +209,13 @@ def analyze(df: pd.DataFrame, reps: int, seed: int) -> dict:
                              "success_rate": float(c["success_rate"].mean()),
                              "return_mean": float(c["return_mean"].mean()),
                              "env_steps": float(c["env_steps"].mean()), "wall_s": float(c["wall_s"].mean()),
-                             "nfe": float(c["nfe"].mean())})
+                             "nfe": float(c["nfe"].mean()), "eval_sampler": samplers(c)})
             grid, mat = _curve_matrix([[curves[i]] for i in c["trial_id"]], "env_steps")
             task_curves[(task, method)] = (grid, *stats.curve_ci(
                 mat, stats.mean, reps, stats.stream_seed(seed, lab, task, method, "task-curve")), len(c))
         per_task = pd.DataFrame(per_task)
         compute = {m: {k: float(v[k].mean()) for k in ("env_steps", "grad_steps", "nfe", "wall_s")}
+                   | {"eval_sampler": samplers(fin[fin["method"] == m])}
                    for m, v in per_task.groupby("method")} if len(per_task) else {}
         out["groups"].append({"group": grp, "aggregates": agg, "pretrained": start_agg, "improvement": gain_agg,
                               "poi": poi, "taus": taus, "profiles": prof,

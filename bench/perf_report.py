@@ -56,7 +56,8 @@ def synthetic_results(n_trials: int = 1000, seed: int = 0, n_tasks: int = N_TASK
                                  "env_steps": int(steps[i]), "wall_s": float(wall[i]), "nfe": int(steps[i]) * (m + 1),
                                  "grad_steps": i * 10, "episodes_seen": i * 100, "return_mean": float(score[i]),
                                  "return_std": 1.0, "success_rate": float(score[i]) / 100,
-                                 "normalized_score": float(score[i]), "eval_episodes": 64})
+                                 "normalized_score": float(score[i]), "eval_episodes": 64,
+                                 "eval_sampler": "ode" if m == 1 else "ddpm"})
     return pd.DataFrame(rows).reindex(columns=res.COLUMNS)
 
 

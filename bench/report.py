@@ -47,14 +47,15 @@ def aggregate_table(r: dict) -> Table:
     names = sorted(agg, key=lambda m: (-agg[m]["iqm"][0], m))
     comp = r["compute"]
     order = {m: int(ranks[m].lstrip("=")) if ranks[m] != analysis.UNRANKED else 10**6 for m in ranks}
-    rows = [[(ranks[m], order[m]), m, str(len(g.tasks)), str(len(g.seeds[m])),
+    rows = [[(ranks[m], order[m]), m, comp[m]["eval_sampler"], str(len(g.tasks)), str(len(g.seeds[m])),
              _ci(r["pretrained"][m]["iqm"]), _ci(agg[m]["iqm"]), _ci(r["improvement"][m]["iqm"]),
              _ci(agg[m]["mean"]), _ci(agg[m]["median"]), _ci(agg[m]["optimality_gap"]),
              _num(comp[m]["env_steps"], 0), _num(comp[m]["grad_steps"], 0), _num(comp[m]["nfe"], 0),
              _num(comp[m]["wall_s"], 0)]
             for m in names]
-    return ["rank (IQM)", "method", "tasks", "runs/task", "pretrained IQM", "IQM", "improvement IQM", "mean",
-            "median", "optimality gap", "env steps/run", "optimizer steps/run", "NFE/run", "wall s/run"], rows
+    return ["rank (IQM)", "method", "eval sampler", "tasks", "runs/task", "pretrained IQM", "IQM",
+            "improvement IQM", "mean", "median", "optimality gap", "env steps/run", "optimizer steps/run", "NFE/run",
+            "wall s/run"], rows
 
 
 def headline_table(result: dict) -> Table:
@@ -64,7 +65,8 @@ def headline_table(result: dict) -> Table:
     methods = sorted({m for r in groups for m in r["group"].methods})
     rows = []
     for m in methods:
-        row: list[Cell] = [m]
+        used = sorted({r["compute"][m]["eval_sampler"] for r in groups if m in r["compute"]})
+        row: list[Cell] = [m, ", ".join(used) or "?"]
         for r in groups:
             if m in r["aggregates"]:
                 p, lo, hi = r["aggregates"][m]["iqm"]
@@ -75,17 +77,18 @@ def headline_table(result: dict) -> Table:
         rows.append(row)
     first = groups[0]["aggregates"] if groups else {}
     rows.sort(key=lambda row: (-first[row[0]]["iqm"][0] if row[0] in first else math.inf, row[0]))
-    return ["method"] + [r["group"].label for r in groups], rows
+    return ["method", "eval sampler"] + [r["group"].label for r in groups], rows
 
 
 def task_table(r: dict) -> Table:
-    rows = [[d["task"], d["method"], str(d["seeds"]), _ci((d["start"], d["start_low"], d["start_high"])),
+    rows = [[d["task"], d["method"], d["eval_sampler"], str(d["seeds"]),
+             _ci((d["start"], d["start_low"], d["start_high"])),
              _ci((d["score"], d["ci_low"], d["ci_high"])),
              _ci((d["improvement"], d["improvement_low"], d["improvement_high"])),
              _num(d["success_rate"]), _num(d["return_mean"], 3), _num(d["env_steps"], 0), _num(d["grad_steps"], 0),
              _num(d["nfe"], 0), _num(d["wall_s"], 1)] for d in r["per_task"].to_dict("records")]
-    return ["task", "method", "seeds", "pretrained (step 0) [95% CI]", "final [95% CI]", "improvement [95% CI]",
-            "success rate", "return", "env steps", "optimizer steps", "nfe", "wall s"], rows
+    return ["task", "method", "eval sampler", "seeds", "pretrained (step 0) [95% CI]", "final [95% CI]",
+            "improvement [95% CI]", "success rate", "return", "env steps", "optimizer steps", "nfe", "wall s"], rows
 
 
 def poi_table(r: dict) -> Table:

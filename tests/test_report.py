@@ -162,7 +162,7 @@ def test_chromium_renders_tables_and_figures(toy, tmp_path):
     # the DOM after scripts ran, with two clicks on the per-task table's score header replayed by a script
     sorted_copy = tmp_path / "sorted.html"
     sorted_copy.write_text(page.read_text().replace(
-        "</body>", "<script>sortTable('task0',3);sortTable('task0',3);</script></body>"))
+        "</body>", "<script>sortTable('task0',4);sortTable('task0',4);</script></body>"))
     r = _chromium(f"--user-data-dir={tmp_path / 'profile2'}", "--dump-dom", sorted_copy.resolve().as_uri())
     dom = r.stdout
     assert '<table id="agg0" class="sortable"' in dom, r.stderr[-2000:]
@@ -173,7 +173,7 @@ def test_chromium_renders_tables_and_figures(toy, tmp_path):
     scores = [float(re.findall(r'<td data-v="([^"]+)"', row)[0]) for row in body.split("<tr>")[1:]]
     assert len(scores) == 7 and scores == sorted(scores, reverse=True)  # by the numbers; second click: descending
     original = (toy["a"] / "leaderboard.html").read_text().split('<table id="task0"')[1].split("</tbody>")[0]
-    assert [float(v) for v in re.findall(r'<tr><td>[^<]*</td><td>[^<]*</td><td>[^<]*</td><td data-v="([^"]+)"',
+    assert [float(v) for v in re.findall(r'<tr>(?:<td>[^<]*</td>){4}<td data-v="([^"]+)"',
                                          original)] != scores  # the script did reorder the rows
 
 
@@ -221,17 +221,20 @@ def test_aggregate_pretrained_and_improvement_iqm(toy):
 
 
 def test_headline_table_has_every_group_and_method(toy):
-    """The headline opens the report: a column per (suite, budget) group, a row per method, each cell the
-    group's final IQM with its CI; a method missing a task of the group says so instead of a number."""
+    """The headline opens the report: a column per (suite, budget) group, a row per method with the sampler
+    its trials were evaluated with, each cell the group's final IQM with its CI; a method missing a task of
+    the group says so instead of a number."""
     doc = json.loads((toy["a"] / "aggregates.json").read_text())
     csv = pd.read_csv(toy["a"] / "aggregates.csv")
     md = (toy["a"] / "leaderboard.md").read_text()
     head = md.split("## Headline: final IQM per suite")[1].split("\n## ")[0]
     lines = [ln for ln in head.splitlines() if ln.startswith("| ")]
-    assert lines[0] == "| method | " + " | ".join(f"{g['suite']} / {g['budget']}" for g in doc["groups"]) + " |"
+    labels = " | ".join(f"{g['suite']} / {g['budget']}" for g in doc["groups"])
+    assert lines[0] == f"| method | eval sampler | {labels} |"
     cells = {ln.split(" | ")[0][2:]: ln for ln in lines[1:]}
     assert set(cells) == {"method00", "method01", "method02", "method_partial"}
     assert "not in the aggregates" in cells["method_partial"]
+    assert cells["method01"].startswith("| method01 | ode | ") and cells["method00"].startswith("| method00 | ddpm | ")
     for m in ("method00", "method01", "method02"):
         row = csv[(csv["section"] == "aggregate") & (csv["metric"] == "iqm") & (csv["method"] == m)].iloc[0]
         assert f"{row['estimate']:.1f} [{row['ci_low']:.1f}, {row['ci_high']:.1f}]" in cells[m]
