@@ -16,20 +16,21 @@ from pathlib import Path
 
 import pandas as pd
 
-from bench.analysis import final_rows
+from bench.analysis import final_rows, samplers
 from bench.results import load
 
 
 def cells(df: pd.DataFrame) -> pd.DataFrame:
     """Results rows -> one row per (suite, task, method): start, final, seeds, grad_steps, nfe_per_step
-    (means over the cell's finished seeds; a seed's latest trial only)."""
+    (means over the cell's finished seeds; a seed's latest trial only), sampler (the evaluation sampler(s))."""
     final, _ = final_rows(df)
     first = df[df["eval_index"] == 0].set_index("trial_id")["normalized_score"]
     final = final.assign(start=final["trial_id"].map(first), nfe_per_step=final["nfe"] / final["env_steps"])
     out = final.groupby(["suite", "task", "method"], sort=True).agg(
         start=("start", "mean"), final=("normalized_score", "mean"), seeds=("seed", "nunique"),
-        grad_steps=("grad_steps", "mean"), nfe_per_step=("nfe_per_step", "mean"), sampler=("eval_sampler", "first"))
-    return out.reset_index()
+        grad_steps=("grad_steps", "mean"), nfe_per_step=("nfe_per_step", "mean"))
+    sampler = final.groupby(["suite", "task", "method"], sort=True)[["eval_sampler"]].apply(samplers)
+    return out.assign(sampler=sampler).reset_index()
 
 
 def table(c: pd.DataFrame, suites: list[str]) -> str:
@@ -43,7 +44,7 @@ def table(c: pd.DataFrame, suites: list[str]) -> str:
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for method in sorted(c["method"].unique()):
         m = c[c["method"] == method].set_index(["suite", "task"])
-        row = [method, m["sampler"].iloc[0]]
+        row = [method, ", ".join(sorted({s for cell in m["sampler"] for s in cell.split(", ")}))]
         for s, t in tasks:
             if (s, t) not in m.index:
                 row.append("not yet")
