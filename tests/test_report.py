@@ -238,3 +238,20 @@ def test_headline_table_has_every_group_and_method(toy):
     for m in ("method00", "method01", "method02"):
         row = csv[(csv["section"] == "aggregate") & (csv["metric"] == "iqm") & (csv["method"] == m)].iloc[0]
         assert f"{row['estimate']:.1f} [{row['ci_low']:.1f}, {row['ci_high']:.1f}]" in cells[m]
+
+
+def test_headline_lists_each_sampler_once():
+    """A method scored with different samplers across groups (or within one, joined "a, b") shows each once."""
+    from types import SimpleNamespace
+
+    from bench.report import headline_table
+
+    def group(label, sampler):
+        g = SimpleNamespace(methods=["m"], label=label, seeds={"m": [0, 1]})
+        return {"group": g, "compute": {"m": {"eval_sampler": sampler}}, "aggregates": {"m": {"iqm": (1.0, 0.5, 2.0)}},
+                "ranks": {"m": "1"}}
+
+    head, rows = headline_table({"groups": [group("all / quick", "ddpm, ode"), group("a / quick", "ode"),
+                                            group("b / quick", "ddpm")]})
+    assert head == ["method", "eval sampler", "all / quick", "a / quick", "b / quick"]
+    assert rows[0][:2] == ["m", "ddpm, ode"]
