@@ -1,4 +1,4 @@
-"""`metaworld`: the 50 Meta-World v3 single tasks (MT1), default the MT10 set.
+"""`metaworld`: the 50 Meta-World v3 single tasks (MT1); default tasks pick-place-v3 and push-v3.
 
 - Observation 39 (goal observable), action 4 in [-1, 1], 500-step episodes.
 - Initial states: state id k -> train task k % 50 of `metaworld.MT1(name, seed=0)`, set with task
