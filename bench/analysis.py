@@ -159,6 +159,11 @@ def samplers(rows: pd.DataFrame) -> str:
     return ", ".join(sorted(rows["eval_sampler"].dropna().astype(str).unique())) or "?"
 
 
+def merge_samplers(joined) -> str:
+    """Strings as `samplers` returns them (e.g. ["ddpm, ode", "ode"]) -> each sampler once, joined ("ddpm, ode")."""
+    return ", ".join(sorted({s for j in joined for s in j.split(", ") if s != "?"})) or "?"
+
+
 def analyze(df: pd.DataFrame, reps: int, seed: int) -> dict:
     """Everything the report shows, as plain tables and arrays."""
     df = with_overall(df)

@@ -65,8 +65,8 @@ def headline_table(result: dict) -> Table:
     methods = sorted({m for r in groups for m in r["group"].methods})
     rows = []
     for m in methods:
-        used = sorted({s for r in groups if m in r["compute"] for s in r["compute"][m]["eval_sampler"].split(", ")})
-        row: list[Cell] = [m, ", ".join(used) or "?"]
+        used = (r["compute"][m]["eval_sampler"] for r in groups if m in r["compute"])
+        row: list[Cell] = [m, analysis.merge_samplers(used)]
         for r in groups:
             if m in r["aggregates"]:
                 p, lo, hi = r["aggregates"][m]["iqm"]

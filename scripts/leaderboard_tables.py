@@ -16,7 +16,7 @@ from pathlib import Path
 
 import pandas as pd
 
-from bench.analysis import final_rows, samplers
+from bench.analysis import final_rows, merge_samplers, samplers
 from bench.results import load
 
 
@@ -44,7 +44,7 @@ def table(c: pd.DataFrame, suites: list[str]) -> str:
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for method in sorted(c["method"].unique()):
         m = c[c["method"] == method].set_index(["suite", "task"])
-        row = [method, ", ".join(sorted({s for cell in m["sampler"] for s in cell.split(", ")}))]
+        row = [method, merge_samplers(m["sampler"])]
         for s, t in tasks:
             if (s, t) not in m.index:
                 row.append("not yet")
