@@ -17,6 +17,7 @@ Rules (written into the report):
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -159,7 +160,7 @@ def samplers(rows: pd.DataFrame) -> str:
     return ", ".join(sorted(rows["eval_sampler"].dropna().astype(str).unique())) or "?"
 
 
-def merge_samplers(joined) -> str:
+def merge_samplers(joined: Iterable[str]) -> str:
     """Strings as `samplers` returns them (e.g. ["ddpm, ode", "ode"]) -> each sampler once, joined ("ddpm, ode")."""
     return ", ".join(sorted({s for j in joined for s in j.split(", ") if s != "?"})) or "?"
 
