@@ -61,6 +61,17 @@ def reset_to(env, tasks: tuple, state_id: int) -> np.ndarray:
     return env.reset()[0]
 
 
+def restore(env, snap: dict) -> None:
+    """`gym_mujoco_restore`, then Meta-World's cached observation space recomputed from the restored
+    `_partially_observable`. The cache is not plain data, so no snapshot holds it: a snapshot of an env
+    never reset (a trial checkpointed at its first evaluation) restores `_partially_observable = True`
+    beside the cache that set_state's reset deleted, and the next `set_task` failed deleting it again."""
+    gym_mujoco_restore(env, snap)
+    u = env.unwrapped
+    vars(u).pop("sawyer_observation_space", None)
+    u.sawyer_observation_space  # noqa: B018 - cached_property: reading it fills the cache
+
+
 def touching_object(env, object_geom_id: int) -> bool:
     """Meta-World's `SawyerXYZEnv.touching_object` with the contact scan vectorized: the same contacts,
     their forces summed in the same order, so the same bool bit for bit (a test compares whole
@@ -142,7 +153,7 @@ class MetaWorldSuite(Suite):
         envs = [_make(task, int(s)) for s in seeds]
         tasks = _train_tasks(task)
         return GymChunkVecEnv(envs, self.spec(task), seed, lambda env, s: reset_to(env, tasks, s),
-                              snapshot_fn=gym_mujoco_snapshot, restore_fn=gym_mujoco_restore)
+                              snapshot_fn=gym_mujoco_snapshot, restore_fn=restore)
 
     def official_evaluation(self, task, agent, episodes, seed):
         """`metaworld.evaluation.evaluation` on an MT1 vector env of one env with pseudorandom task

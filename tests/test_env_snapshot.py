@@ -171,3 +171,24 @@ def test_real_suite_snapshot_restores_bitwise(name, task, n_before, n_after):
     state = check_restore(lambda: suite.make_env(task, 2, seed=3), n_before, n_after)
     assert len(state["envs"]) == 2 and state["t"].shape == (2,)
     assert "mj" in state["envs"][0]  # the MuJoCo state travels as arrays
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name,task", [(name, task) for name, task, _, _ in REAL])
+def test_real_suite_snapshot_of_envs_never_reset(name, task):
+    """A trial checkpointed at its first evaluation snapshots training envs that group methods have
+    not reset yet; the resumed envs must then reset to given states and step as the originals do."""
+    suite = _real_suite(name)
+    rng = np.random.default_rng(0)
+    a = suite.make_env(task, 2, seed=3)
+    b = suite.make_env(task, 2, seed=3)
+    try:
+        state = a.get_state()
+        chunks = [random_chunks(a, rng) for _ in range(4)]
+        ids = np.array([7, 7])
+        out_a = [a.reset(ids)] + replay(a, chunks)
+        b.set_state(roundtrip(state))
+        assert differences(out_a, [b.reset(ids)] + replay(b, chunks)) == []
+    finally:
+        a.close()
+        b.close()
