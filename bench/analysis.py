@@ -220,15 +220,25 @@ def analyze(df: pd.DataFrame, reps: int, seed: int) -> dict:
             task_curves[(task, method)] = (grid, *stats.curve_ci(
                 mat, stats.mean, reps, stats.stream_seed(seed, lab, task, method, "task-curve")), len(c))
         per_task = pd.DataFrame(per_task)
-        compute = {m: {k: float(v[k].mean()) for k in ("env_steps", "grad_steps", "nfe", "wall_s")}
-                   | {"eval_sampler": samplers(fin[fin["method"] == m])}
-                   for m, v in per_task.groupby("method")} if len(per_task) else {}
+        compute = {m: run_compute(v, grp.seeds.get(m)) | {"eval_sampler": samplers(v)}
+                   for m, v in fin.groupby("method", sort=True)}
         out["groups"].append({"group": grp, "aggregates": agg, "pretrained": start_agg, "improvement": gain_agg,
                               "poi": poi, "taus": taus, "profiles": prof,
                               "efficiency": eff, "per_task": per_task, "task_curves": task_curves,
                               "ranks": _ranks(agg, grp.seeds), "compute": compute})
     out["groups"].sort(key=lambda r: (r["group"].suite != ALL_SUITES, r["group"].suite, r["group"].budget))
     return out
+
+
+def run_compute(rows: pd.DataFrame, seeds: list[int] | None) -> dict[str, float]:
+    """Mean env steps, optimizer steps, NFE and wall seconds per run: over one method's final rows (R,), the
+    mean of each task's mean. With `seeds` (the method's aggregated seeds) only those runs count, so the
+    compute printed beside a rank is that of the runs ranked."""
+    if seeds is not None:
+        rows = rows[rows["seed"].astype(int).isin(seeds)]
+    tasks = [v.sort_values("seed") for _, v in rows.groupby("task", sort=True)]
+    return {k: float(pd.Series([float(v[k].mean()) for v in tasks], dtype=np.float64).mean())
+            for k in ("env_steps", "grad_steps", "nfe", "wall_s")}
 
 
 def _ranks(agg: dict, seeds: dict[str, list[int]]) -> dict[str, str]:
