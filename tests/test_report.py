@@ -11,6 +11,7 @@ import pandas as pd
 import pytest
 
 from bench import results as res
+from bench.analysis import analyze, final_rows
 from bench.cli import main
 from bench.perf_report import synthetic_results
 from bench.report import generate
@@ -258,8 +259,6 @@ def test_headline_lists_each_sampler_once():
 
 
 def test_compute_beside_a_rank_counts_only_the_ranked_runs():
-    from bench.analysis import analyze, final_rows
-
     df = _toy_table()
     result = analyze(df, reps=REPS, seed=0)
     g = next(r for r in result["groups"] if r["group"].suite == "synth")
