@@ -226,11 +226,44 @@ def test_a_full_disk_stops_the_sweep_with_one_line_and_loses_nothing(reference, 
     pd.testing.assert_frame_equal(_table(results), reference)
 
 
+def _children(pids: set[int]) -> list[int]:
+    """PIDs whose parent is in `pids` (read from /proc/PID/stat, whose 4th field is the parent)."""
+    out = []
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                ppid = int((d / "stat").read_text().rsplit(")", 1)[1].split()[1])
+            except (OSError, IndexError, ValueError):
+                continue
+            if ppid in pids:
+                out.append(int(d.name))
+    return out
+
+
+def _lose_node(cluster, node) -> None:
+    """Lose `node` as a crashed machine does: its raylet and every worker it started die together.
+    Removing only the raylet gives its workers up to a second to notice, and a trial near its end can
+    finish and deliver its result in that time, so nothing would be retried."""
+    raylets = {info.process.pid for info in node.all_processes["raylet"]}
+    workers = _children(raylets)  # read before the raylet dies and its children are re-parented
+    cluster.remove_node(node, allow_graceful=False)
+    for pid in workers:
+        try:
+            os.kill(pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+
+
 def test_lost_ray_node_mid_sweep_gives_identical_results(tmp_path):
     ray = pytest.importorskip("ray")
     from ray.cluster_utils import Cluster
 
-    grid = build_grid("toy", ["reach"], ["dppo", "gaussian_ppo"], 2, "smoke", {})
+    # four times smoke's env steps, at smoke's eval interval: each trial stays mid-training for seconds
+    # (smoke's own trials end in a fraction of a second once a worker is warm), so both nodes are
+    # inside a trial at once long enough for the removal to land there
+    smoke = get_budget("smoke")
+    env_steps = 4 * smoke.env_steps
+    grid = build_grid("toy", ["reach"], ["dppo", "gaussian_ppo"], 2, "smoke", {"budget.env_steps": str(env_steps)})
     run_sweep(grid, tmp_path / "serial", "serial", log=lambda s: None)
     os.environ["PYTHONPATH"] = f"{REPO}{os.pathsep}{os.environ.get('PYTHONPATH', '')}"
     cluster = Cluster(initialize_head=True, head_node_args={"num_cpus": 0})
@@ -239,10 +272,9 @@ def test_lost_ray_node_mid_sweep_gives_identical_results(tmp_path):
         ray.init(address=cluster.address, include_dashboard=False, log_to_driver=False)
         cluster.wait_for_nodes()
         logs: list[str] = []
-        smoke = get_budget("smoke")
-        n_evals = smoke.env_steps // smoke.eval_every + 1
+        n_evals = env_steps // smoke.eval_every + 1
         # A removal that lands just as the victim's trial finishes retries nothing (the trial's result
-        # is already in flight), so the scenario gets up to three tries, each on a fresh node pair.
+        # is already on its way), so the scenario gets up to three tries, each on a fresh node pair.
         for attempt in range(3):
             out, victim = tmp_path / f"ray{attempt}", workers[0]
             stop, removed = threading.Event(), threading.Event()
@@ -250,7 +282,7 @@ def test_lost_ray_node_mid_sweep_gives_identical_results(tmp_path):
             def kill_a_node_once_running(out=out, victim=victim, stop=stop, removed=removed):
                 while not stop.is_set():
                     if _in_flight(out / ".checkpoints", n_evals) >= 2:  # both nodes are inside a trial
-                        cluster.remove_node(victim, allow_graceful=False)
+                        _lose_node(cluster, victim)
                         removed.set()
                         return
                     time.sleep(0.05)
