@@ -226,18 +226,23 @@ def test_a_full_disk_stops_the_sweep_with_one_line_and_loses_nothing(reference, 
     pd.testing.assert_frame_equal(_table(results), reference)
 
 
-def _children(pids: set[int]) -> list[int]:
-    """PIDs whose parent is in `pids` (read from /proc/PID/stat, whose 4th field is the parent)."""
-    out = []
+def _pids_where(test) -> list[int]:
+    """PIDs of the other processes whose /proc/PID directory passes `test` (one that vanishes or
+    cannot be read while it is looked at does not)."""
+    pids = []
     for d in Path("/proc").iterdir():
-        if d.name.isdigit():
+        if d.name.isdigit() and int(d.name) != os.getpid():
             try:
-                ppid = int((d / "stat").read_text().rsplit(")", 1)[1].split()[1])
+                if test(d):
+                    pids.append(int(d.name))
             except (OSError, IndexError, ValueError):
-                continue
-            if ppid in pids:
-                out.append(int(d.name))
-    return out
+                pass
+    return pids
+
+
+def _children(pids: set[int]) -> list[int]:
+    """PIDs whose parent is in `pids` (the 4th field of /proc/PID/stat)."""
+    return _pids_where(lambda d: int((d / "stat").read_text().rsplit(")", 1)[1].split()[1]) in pids)
 
 
 def _lose_node(cluster, node) -> None:
@@ -311,15 +316,7 @@ def test_lost_ray_node_mid_sweep_gives_identical_results(tmp_path):
 def _processes_with_env(needle: str) -> list[int]:
     """PIDs whose environment contains `needle` (the test's private cache path): the sweep's Ray
     driver, raylet, GCS and workers all inherit it."""
-    pids = []
-    for d in Path("/proc").iterdir():
-        if d.name.isdigit() and int(d.name) != os.getpid():
-            try:
-                if needle.encode() in (d / "environ").read_bytes():
-                    pids.append(int(d.name))
-            except OSError:
-                pass
-    return pids
+    return _pids_where(lambda d: needle.encode() in (d / "environ").read_bytes())
 
 
 @pytest.mark.parametrize("sig,code", [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
