@@ -96,9 +96,12 @@ class StopRequest:
             raise KeyboardInterrupt
 
     def install(self) -> StopRequest:
+        """Take SIGINT / SIGTERM; installing again (after a library replaced a handler) keeps the first
+        saved handlers, which `restore` puts back."""
         if threading.current_thread() is threading.main_thread():  # signals only reach the main thread
             for sig in (signal.SIGINT, signal.SIGTERM):
-                self._saved[sig] = signal.signal(sig, self._handle)
+                previous = signal.signal(sig, self._handle)
+                self._saved.setdefault(sig, previous)
         return self
 
     def restore(self) -> None:
@@ -269,6 +272,10 @@ def _probe_address(address: str, timeout: float = 3.0) -> None:
 def _run_ray(todo, rev, workers, address, gpus, on_result, prog, stop: StopRequest, max_retries: int = 2):
     os.environ.setdefault("RAY_AUTH_MODE", "disabled")
     os.environ.setdefault("RAY_DEDUP_LOGS", "0")
+    # before importing and starting Ray, which take seconds: a KeyboardInterrupt raised inside them can
+    # be caught there, and the sweep ran on (a Ctrl-C 2.5 s after `bench run` started); the handler
+    # records the signal instead of raising
+    stop.install()
     try:
         import ray
     except ImportError:
@@ -300,7 +307,9 @@ def _run_ray(todo, rev, workers, address, gpus, on_result, prog, stop: StopReque
             raise UserError(f"--memory-per-trial {todo[0].memory_mb:g} MB is more than the Ray cluster offers "
                             f"({avail.get('memory', 0) / 2**20:,.0f} MB); lower it")
         remote = ray.remote(num_cpus=todo[0].threads, num_gpus=gpus, max_retries=0, **memory)(run_trial)
-        stop.install()  # after ray.init, which installs its own SIGTERM handler
+        stop.install()  # again after ray.init, which installs its own SIGTERM handler
+        if stop.signum is not None:  # stopped while Ray started: nothing submitted
+            return
         pending = {remote.remote(spec, rev): (spec, 1) for spec in todo}
         prog.running = min(len(todo), int(avail.get("CPU", 1)))
         while pending:

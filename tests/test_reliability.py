@@ -313,6 +313,29 @@ def test_lost_ray_node_mid_sweep_gives_identical_results(tmp_path):
         cluster.shutdown()
 
 
+def test_a_signal_while_ray_starts_stops_the_sweep_before_any_trial(tmp_path, monkeypatch):
+    """A Ctrl-C while Ray imports and starts (seconds) is not lost, even where code in there catches the
+    KeyboardInterrupt: the sweep submits no trial, writes no row and says it was stopped."""
+    import ray
+
+    real_init = ray.init
+
+    def init_catching_the_interrupt(*args, **kwargs):
+        try:
+            os.kill(os.getpid(), signal.SIGINT)
+            time.sleep(0.5)
+        except KeyboardInterrupt:  # as a library's broad `except` would
+            pass
+        return real_init(*args, **kwargs)
+
+    monkeypatch.setattr(ray, "init", init_catching_the_interrupt)
+    grid = build_grid("toy", ["bandit"], ["gaussian_ppo"], 1, "smoke", {})
+    summary = run_sweep(grid, tmp_path, "ray", workers=1, log=lambda s: None)
+    assert summary["stopped_by"] == signal.SIGINT and summary["ran"] == 0 and summary["not_run"] == 1, summary
+    assert not (tmp_path / res.RESULTS_FILE).exists()
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # the sweep's handler is gone
+
+
 def _processes_with_env(needle: str) -> list[int]:
     """PIDs whose environment contains `needle` (the test's private cache path): the sweep's Ray
     driver, raylet, GCS and workers all inherit it."""
