@@ -318,7 +318,7 @@ def test_a_signal_while_ray_starts_stops_the_sweep_before_any_trial(tmp_path, mo
     KeyboardInterrupt: the sweep submits no trial, writes no row and says it was stopped."""
     import ray
 
-    real_init = ray.init
+    real_init, handler_before = ray.init, signal.getsignal(signal.SIGINT)
 
     def init_catching_the_interrupt(*args, **kwargs):
         try:
@@ -333,7 +333,7 @@ def test_a_signal_while_ray_starts_stops_the_sweep_before_any_trial(tmp_path, mo
     summary = run_sweep(grid, tmp_path, "ray", workers=1, log=lambda s: None)
     assert summary["stopped_by"] == signal.SIGINT and summary["ran"] == 0 and summary["not_run"] == 1, summary
     assert not (tmp_path / res.RESULTS_FILE).exists()
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # the sweep's handler is gone
+    assert signal.getsignal(signal.SIGINT) == handler_before  # the sweep's handler is gone (CI may start with SIG_IGN)
 
 
 def _processes_with_env(needle: str) -> list[int]:
