@@ -210,9 +210,12 @@ def run_sweep(grid: list[TrialSpec], results_dir: Path, scheduler: str = "ray", 
         if scheduler not in ("serial", "ray"):
             raise UserError(f"unknown scheduler {scheduler!r}; accepted: ray, serial")
         stop = StopRequest(interrupt_first=scheduler == "serial")
+        # before Ray is imported and started, which take seconds: a KeyboardInterrupt raised inside them
+        # can be caught there, and the sweep ran on (a Ctrl-C 2.5 s after `bench run` started); the
+        # handler records the signal instead of raising
+        stop.install()
         try:
             if scheduler == "serial":
-                stop.install()
                 for spec in todo:
                     prog.running = 1
                     on_result(run_trial(spec, rev))
@@ -272,10 +275,6 @@ def _probe_address(address: str, timeout: float = 3.0) -> None:
 def _run_ray(todo, rev, workers, address, gpus, on_result, prog, stop: StopRequest, max_retries: int = 2):
     os.environ.setdefault("RAY_AUTH_MODE", "disabled")
     os.environ.setdefault("RAY_DEDUP_LOGS", "0")
-    # before importing and starting Ray, which take seconds: a KeyboardInterrupt raised inside them can
-    # be caught there, and the sweep ran on (a Ctrl-C 2.5 s after `bench run` started); the handler
-    # records the signal instead of raising
-    stop.install()
     try:
         import ray
     except ImportError:
