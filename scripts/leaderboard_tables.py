@@ -1,17 +1,23 @@
-"""The README's per-task leaderboard tables, regenerated from a results directory.
+"""The README's per-task leaderboard tables and `docs/leaderboard-runs.md`, regenerated from results.
 
-One markdown table per group of suites: a row per method, a column per task with the mean pretrained
-score (env step 0) -> the mean final score over the seeds finished there (the count in brackets where it
-differs from the table's usual count), then each suite's mean optimizer steps and training NFE per env
-step per trial. The statistics with intervals are the report's (`bench report`); this is the overview.
+Default: one markdown table per group of suites: a row per method, a column per task with the mean
+pretrained score (env step 0) -> the mean final score over the seeds finished there (the count in
+brackets where it differs from the table's usual count), then each suite's mean optimizer steps and
+training NFE per env step per trial. The statistics with intervals are the report's (`bench report`);
+this is the overview.
+
+`--runs`: the per-run view the README's findings count from: every run's start -> final per suite and
+task, how many runs of each method gained, held or fell, and head-to-head counts for method pairs.
 
     .venv/bin/python scripts/leaderboard_tables.py results/leaderboard
     .venv/bin/python scripts/leaderboard_tables.py results/leaderboard --tables metaworld,robosuite gym
+    .venv/bin/python scripts/leaderboard_tables.py results/leaderboard --runs > docs/leaderboard-runs.md
 """
 
 from __future__ import annotations
 
 import argparse
+import textwrap
 from pathlib import Path
 
 import pandas as pd
@@ -19,13 +25,25 @@ import pandas as pd
 from bench.analysis import final_rows, merge_samplers, samplers
 from bench.results import load
 
+# Pairs whose published trends the README weighs: (method, the one it is compared with).
+PAIRS = [("mix_grpo", "grpo"), ("dppo", "gaussian_ppo"), ("dlpo", "dlpo_beta0")]
+# Two final scores (or a start and a final) closer than this, in normalized points, count as level.
+LEVEL = 0.5
+
+
+def runs(df: pd.DataFrame) -> pd.DataFrame:
+    """Results rows -> one row per finished run (a seed's latest ok trial): suite, task, method, seed, start
+    (the step-0 score), normalized_score (the final one), eval_sampler, grad_steps, nfe, env_steps."""
+    final, _ = final_rows(df)
+    first = df[df["eval_index"] == 0].set_index("trial_id")["normalized_score"]
+    return final.assign(start=final["trial_id"].map(first))
+
 
 def cells(df: pd.DataFrame) -> pd.DataFrame:
     """Results rows -> one row per (suite, task, method): start, final, seeds, grad_steps, nfe_per_step
     (means over the cell's finished seeds; a seed's latest trial only), sampler (the evaluation sampler(s))."""
-    final, _ = final_rows(df)
-    first = df[df["eval_index"] == 0].set_index("trial_id")["normalized_score"]
-    final = final.assign(start=final["trial_id"].map(first), nfe_per_step=final["nfe"] / final["env_steps"])
+    final = runs(df)
+    final = final.assign(nfe_per_step=final["nfe"] / final["env_steps"])
     out = final.groupby(["suite", "task", "method"], sort=True).agg(
         start=("start", "mean"), final=("normalized_score", "mean"), seeds=("seed", "nunique"),
         grad_steps=("grad_steps", "mean"), nfe_per_step=("nfe_per_step", "mean"))
@@ -59,12 +77,97 @@ def table(c: pd.DataFrame, suites: list[str]) -> str:
     return f"Seeds per cell: {usual}, or as bracketed.\n\n" + "\n".join(lines)
 
 
+def _fmt(x: float, decimals: int) -> str:
+    return f"{x:.{decimals}f}"
+
+
+def _decimals(r: pd.DataFrame) -> int:
+    """0 where every score is a whole number (Meta-World's success over 50 goals), else 1."""
+    v = pd.concat([r["start"], r["normalized_score"]])
+    return 0 if bool((v == v.round()).all()) else 1
+
+
+def _sign(d: float) -> int:
+    return 0 if abs(d) < LEVEL else (1 if d > 0 else -1)
+
+
+def run_tables(r: pd.DataFrame, suite: str) -> str:
+    """Markdown: per task of `suite`, methods x seeds, each cell that run's start -> final score."""
+    r = r[r["suite"] == suite]
+    dec, out = _decimals(r), []
+    seeds = sorted(int(s) for s in r["seed"].unique())
+    for task, t in r.groupby("task", sort=True):
+        head = ["method", *(f"seed {s}" for s in seeds)]
+        lines = [f"### {suite} / {task}", "", "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+        for method, m in t.groupby("method", sort=True):
+            by = m.set_index(m["seed"].astype(int))
+            row = [method] + [f"{_fmt(by.at[s, 'start'], dec)} -> {_fmt(by.at[s, 'normalized_score'], dec)}"
+                              if s in by.index else "-" for s in seeds]
+            lines.append("| " + " | ".join(row) + " |")
+        out.append("\n".join(lines))
+    return "\n\n".join(out)
+
+
+def changes(r: pd.DataFrame) -> str:
+    """Markdown: methods x suites, each cell `gained / held / fell` over that suite's runs (final vs start)."""
+    suites = sorted(r["suite"].unique())
+    r = r.assign(change=[_sign(f - s) for f, s in zip(r["normalized_score"], r["start"])])
+    lines = ["| method | " + " | ".join(suites) + " |", "|" + "---|" * (len(suites) + 1)]
+    for method, m in r.groupby("method", sort=True):
+        row = [method]
+        for suite in suites:
+            c = m.loc[m["suite"] == suite, "change"]
+            row.append(f"{(c > 0).sum()} / {(c == 0).sum()} / {(c < 0).sum()}" if len(c) else "-")
+        lines.append("| " + " | ".join(row) + " |")
+    return "\n".join(lines)
+
+
+def versus(r: pd.DataFrame, pairs: list[tuple[str, str]]) -> str:
+    """Markdown: per (a, b) pair and suite, over runs of both at the same (task, seed): how often a's
+    final score is ahead of, level with or behind b's, and the same for the change from each one's start."""
+    key = ["suite", "task", "seed"]
+    lines = ["| a vs b | suite | paired runs | final: a ahead / level / behind | change: a ahead / level / behind |",
+             "|---|---|---|---|---|"]
+    for a, b in pairs:
+        x = r[r["method"] == a].merge(r[r["method"] == b], on=key, suffixes=("_a", "_b"))
+        for suite, g in x.groupby("suite", sort=True):
+            fin = [_sign(p - q) for p, q in zip(g["normalized_score_a"], g["normalized_score_b"])]
+            chg = [_sign((p - s) - (q - t)) for p, s, q, t in
+                   zip(g["normalized_score_a"], g["start_a"], g["normalized_score_b"], g["start_b"])]
+            cnt = [" / ".join(str(v.count(k)) for k in (1, 0, -1)) for v in (fin, chg)]
+            lines.append(f"| {a} vs {b} | {suite} | {len(g)} | {cnt[0]} | {cnt[1]} |")
+    return "\n".join(lines)
+
+
+def runs_doc(df: pd.DataFrame, source: str) -> str:
+    """The whole of `docs/leaderboard-runs.md` for results rows read from `source`."""
+    r = runs(df)
+    intro = (
+        f"Generated from `{source}` by `scripts/leaderboard_tables.py {source} --runs`; do not edit by hand. "
+        "A run is one seed's latest finished trial of a method on a task. Scores are normalized (success x 100 "
+        "on manipulation, D4RL-style return on gym); start is the evaluation at env step 0 (the shared "
+        f"checkpoint under the method's own sampler), final the last. Two scores closer than {LEVEL} points "
+        "count as level. The intervals and ranks are the report's (`reports/leaderboard/`).")
+    parts = [
+        "# Leaderboard runs, one by one", textwrap.fill(intro, 108, break_on_hyphens=False),
+        "## Gained / held / fell, per method and suite", changes(r),
+        "## Head to head, same task and seed", versus(r, PAIRS),
+    ]
+    for suite in sorted(r["suite"].unique()):
+        parts += [f"## {suite}: start -> final per run", run_tables(r, suite)]
+    return "\n\n".join(parts) + "\n"
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("results", type=Path)
     ap.add_argument("--tables", nargs="+", default=["metaworld,robosuite", "gym"],
                     help="one comma-separated list of suites per table")
+    ap.add_argument("--runs", action="store_true", help="print docs/leaderboard-runs.md instead")
     args = ap.parse_args()
+    if args.runs:
+        print(runs_doc(load(args.results), str(args.results)), end="")
+        return
     c = cells(load(args.results))
     print("\n\n".join(table(c, group.split(",")) for group in args.tables))
 

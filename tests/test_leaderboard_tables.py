@@ -37,3 +37,26 @@ def test_cells_average_finished_seeds_and_count_only_each_seeds_latest_trial():
     dppo, grpo = lines[4], lines[5]
     assert grpo == "| grpo | ddpm | 15 -> 40 (2) | 40 -> 20 | not yet | 150 | 6.0 | - | - |"
     assert dppo == "| dppo | ddpm | not yet | not yet | 5 -> 9 | - | - | 200 | 8.0 |"
+
+
+def test_runs_view_counts_changes_and_head_to_head_with_a_level_band():
+    rows = (_trial("gym", "hopper", "grpo", 0, 10, 30, "2026-01-01")
+            + _trial("gym", "hopper", "grpo", 1, 20, 20.4, "2026-01-01")  # within LEVEL: held
+            + _trial("gym", "hopper", "mix_grpo", 0, 10, 40, "2026-01-01")
+            + _trial("gym", "hopper", "mix_grpo", 1, 25, 10, "2026-01-01")
+            + _trial("gym", "hopper", "mix_grpo", 2, 5, 6, "2026-01-01"))  # no grpo seed 2: unpaired
+    r = leaderboard_tables.runs(pd.DataFrame(rows))
+    assert leaderboard_tables.changes(r).splitlines()[2:] == ["| grpo | 1 / 1 / 0 |", "| mix_grpo | 2 / 0 / 1 |"]
+    vs = leaderboard_tables.versus(r, [("mix_grpo", "grpo")]).splitlines()[2:]
+    # seed 0: 40 vs 30 final, +30 vs +20 change; seed 1: 10 vs 20.4, -15 vs +0.4
+    assert vs == ["| mix_grpo vs grpo | gym | 2 | 1 / 0 / 1 | 1 / 0 / 1 |"]
+    tables = leaderboard_tables.run_tables(r, "gym").splitlines()
+    assert tables[0] == "### gym / hopper" and tables[2] == "| method | seed 0 | seed 1 | seed 2 |"
+    assert tables[4:] == ["| grpo | 10.0 -> 30.0 | 20.0 -> 20.4 | - |",
+                          "| mix_grpo | 10.0 -> 40.0 | 25.0 -> 10.0 | 5.0 -> 6.0 |"]
+
+
+def test_committed_runs_doc_matches_the_committed_leaderboard():
+    root = Path(__file__).parents[1]
+    doc = leaderboard_tables.runs_doc(leaderboard_tables.load(root / "results/leaderboard"), "results/leaderboard")
+    assert (root / "docs/leaderboard-runs.md").read_text() == doc
