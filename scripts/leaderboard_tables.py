@@ -39,6 +39,14 @@ def runs(df: pd.DataFrame) -> pd.DataFrame:
     return final.assign(start=final["trial_id"].map(first))
 
 
+def complete(r: pd.DataFrame) -> pd.DataFrame:
+    """Runs as `runs` returns them -> only those of a (suite, method, seed) finished on every task of its
+    suite: the seeds the report's per-suite aggregates use."""
+    tasks = r.groupby("suite")["task"].nunique()
+    have = r.groupby(["suite", "method", "seed"])["task"].transform("nunique")
+    return r[have == r["suite"].map(tasks)]
+
+
 def cells(df: pd.DataFrame) -> pd.DataFrame:
     """Results rows -> one row per (suite, task, method): start, final, seeds, grad_steps, nfe_per_step
     (means over the cell's finished seeds; a seed's latest trial only), sampler (the evaluation sampler(s))."""
@@ -142,16 +150,19 @@ def versus(r: pd.DataFrame, pairs: list[tuple[str, str]]) -> str:
 def runs_doc(df: pd.DataFrame, source: str) -> str:
     """The whole of `docs/leaderboard-runs.md` for results rows read from `source`."""
     r = runs(df)
+    whole = complete(r)
     intro = (
         f"Generated from `{source}` by `scripts/leaderboard_tables.py {source} --runs`; do not edit by hand. "
         "A run is one seed's latest finished trial of a method on a task. Scores are normalized (success x 100 "
         "on manipulation, D4RL-style return on gym); start is the evaluation at env step 0 (the shared "
         f"checkpoint under the method's own sampler), final the last. Two scores closer than {LEVEL} points "
-        "count as level. The intervals and ranks are the report's (`reports/leaderboard/`).")
+        "count as level. The counts take, like the report's per-suite aggregates, only the seeds a method has "
+        "finished on every task of the suite; the tables show every finished run. The intervals and ranks are "
+        "the report's (`reports/leaderboard/`).")
     parts = [
         "# Leaderboard runs, one by one", textwrap.fill(intro, 108, break_on_hyphens=False),
-        "## Gained / held / fell, per method and suite", changes(r),
-        "## Head to head, same task and seed", versus(r, PAIRS),
+        "## Gained / held / fell, per method and suite", changes(whole),
+        "## Head to head, same task and seed", versus(whole, PAIRS),
     ]
     for suite in sorted(r["suite"].unique()):
         parts += [f"## {suite}: start -> final per run", run_tables(r, suite)]

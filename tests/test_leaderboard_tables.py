@@ -60,3 +60,13 @@ def test_committed_runs_doc_matches_the_committed_leaderboard():
     root = Path(__file__).parents[1]
     doc = leaderboard_tables.runs_doc(leaderboard_tables.load(root / "results/leaderboard"), "results/leaderboard")
     assert (root / "docs/leaderboard-runs.md").read_text() == doc
+
+
+def test_counts_take_only_seeds_finished_on_every_task_of_the_suite():
+    rows = (_trial("metaworld", "push-v3", "grpo", 0, 10, 30, "2026-01-01")
+            + _trial("metaworld", "reach-v3", "grpo", 0, 10, 30, "2026-01-01")
+            + _trial("metaworld", "push-v3", "grpo", 1, 10, 30, "2026-01-01")  # reach-v3 seed 1 not yet
+            + _trial("gym", "hopper", "grpo", 1, 10, 30, "2026-01-01"))  # gym has one task: complete
+    r = leaderboard_tables.complete(leaderboard_tables.runs(pd.DataFrame(rows)))
+    assert sorted(zip(r["suite"], r["task"], r["seed"])) == [
+        ("gym", "hopper", 1), ("metaworld", "push-v3", 0), ("metaworld", "reach-v3", 0)]
