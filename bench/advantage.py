@@ -63,20 +63,21 @@ class RunningReturnStd:
 
 
 def group_advantages(scores: np.ndarray, mode: str = "std", p: float = 0.8, clip: float = 5.0,
-                     eps: float = 1e-8) -> tuple[np.ndarray, np.ndarray]:
+                     eps: float = 1e-8, ddof: int = 0) -> tuple[np.ndarray, np.ndarray]:
     """scores (n_groups, G) -> (advantages (n_groups, G), zero-variance group mask (n_groups,)).
 
     std: (r - mean_g) / (std_g + eps); none: r - mean_g; global_std: (r - mean_g) / (std_batch + eps);
     quasi_norm: sqrt(G) c / ||c||_p with c = r - mean_g (p = 2 gives the population-std form).
+    ddof: 0 the population std (numpy's default, Flow-GRPO), 1 the unbiased one (torch's, MixGRPO).
     """
     c = scores - scores.mean(1, keepdims=True)
     degenerate = np.all(np.abs(c) < 1e-12, axis=1)
     if mode == "std":
-        adv = c / (scores.std(1, keepdims=True) + eps)
+        adv = c / (scores.std(1, keepdims=True, ddof=ddof) + eps)
     elif mode == "none":
         adv = c
     elif mode == "global_std":
-        adv = c / (scores.std() + eps)
+        adv = c / (scores.std(ddof=ddof) + eps)
     elif mode == "quasi_norm":
         norm = (np.abs(c) ** p).sum(1, keepdims=True) ** (1 / p)
         adv = np.sqrt(scores.shape[1]) * c / (norm + eps)

@@ -12,7 +12,9 @@ sampler, which items it trains on and their loss. One iteration (`train_iteratio
     metrics: group metrics, the minibatches' mean stats, `metrics`, NFE of rollout and update
 
 Config fields the template reads: n_groups, group_size, score, adv_mode, adv_clip, batch_size,
-update_epochs, max_grad_norm (and quasi_p if the config has it). A subclass sets self.actor and self.opt
+update_epochs, max_grad_norm (and quasi_p, adv_std = "population" | "unbiased" if the config has them).
+When no update item exists (every group degenerate), `empty_update_loss()` may still give its steps
+(DLPO's demonstration term). A subclass sets self.actor and self.opt
 and calls `self.start_groups()`.
 """
 
@@ -47,6 +49,11 @@ class GroupPGMethod(GroupMethod):
     def item_loss(self, data: Any, p: torch.Tensor) -> tuple[torch.Tensor, dict[str, float]]:
         """Loss of the update items p (B,) -> (scalar loss, stats with pg_loss, approx_kl, clipfrac)."""
 
+    def empty_update_loss(self) -> tuple[torch.Tensor, dict[str, float]] | None:
+        """The loss of one optimizer step in an iteration without update items (every group degenerate),
+        taken once per update epoch; None (default): no step."""
+        return None
+
     def adjust_advantages(self, batch: GroupBatch) -> None:
         """Change batch.advantages in place before the update (default: keep the group-relative ones)."""
 
@@ -57,8 +64,9 @@ class GroupPGMethod(GroupMethod):
         cfg = self.cfg
         nfe0 = self.actor.nfe
         extra_args = (cfg.quasi_p,) if hasattr(cfg, "quasi_p") else ()  # else group_rollout's default p
+        ddof = 1 if getattr(cfg, "adv_std", "population") == "unbiased" else 0
         batch = group_rollout(self.ctx, self.group_policy_fn, cfg.n_groups, cfg.group_size, self.iteration, cfg.score,
-                              self.advantage_mode(), cfg.adv_clip, *extra_args)
+                              self.advantage_mode(), cfg.adv_clip, *extra_args, ddof=ddof)
         self.adjust_advantages(batch)
         nfe_rollout = self.actor.nfe - nfe0
         self.iteration += 1
@@ -70,5 +78,12 @@ class GroupPGMethod(GroupMethod):
                 loss, st = self.item_loss(data, p)
                 optimizer_step(loss, [self.opt], self.ctx.counters, self.actor.net.parameters(), cfg.max_grad_norm)
                 stats.append(st)
+        else:
+            for _ in range(cfg.update_epochs):
+                step = self.empty_update_loss()
+                if step is None:
+                    break
+                optimizer_step(step[0], [self.opt], self.ctx.counters, self.actor.net.parameters(), cfg.max_grad_norm)
+                stats.append(step[1])
         return {**batch.metrics(), **mean_stats(stats), **extra, "nfe_rollout": float(nfe_rollout),
                 "nfe_update": float(self.actor.nfe - nfe0 - nfe_rollout)}

@@ -59,7 +59,7 @@ def first_chunk_diversity(first_chunks: torch.Tensor, group_size: int) -> float:
 
 
 def group_rollout(ctx, policy_fn: PolicyFn, n_groups: int, group_size: int, iteration: int, score_rule: str,
-                  adv_mode: str = "std", adv_clip: float = 5.0, quasi_p: float = 0.8) -> GroupBatch:
+                  adv_mode: str = "std", adv_clip: float = 5.0, quasi_p: float = 0.8, ddof: int = 0) -> GroupBatch:
     """One episode per env; env i of group g starts from the group's state. policy_fn must put the
     sampled chunks under extras['actions'] (used for the diversity metric)."""
     if ctx.env.num_envs != n_groups * group_size:
@@ -73,7 +73,7 @@ def group_rollout(ctx, policy_fn: PolicyFn, n_groups: int, group_size: int, iter
                            max_chunk_steps=max_chunk_steps)
     rule = score_rule if score_rule != "auto" else ctx.policy_spec.score
     scores = episode_scores(eps.returns, eps.successes, rule).reshape(n_groups, group_size)[:n_active]
-    adv, degenerate = group_advantages(scores, adv_mode, quasi_p, adv_clip)
+    adv, degenerate = group_advantages(scores, adv_mode, quasi_p, adv_clip, ddof=ddof)
     pad = n_groups - n_active  # groups the budget left out: no episodes, no signal
     adv = np.concatenate([adv, np.zeros((pad, group_size))])
     degenerate = np.concatenate([degenerate, np.ones(pad, bool)])

@@ -12,7 +12,8 @@ its policy loss. One iteration (`train_iteration`):
     policy's forward passes per sample in the rollout and in the update (nfe_rollout, nfe_update)
 
 Config fields the template reads: n_steps, gamma, gae_lambda, vf_coef, critic_warmup_iters, max_grad_norm,
-target_kl (optional), update_epochs, batch_size. A subclass sets in __init__ (in the order that fixes its
+target_kl (optional), update_epochs, batch_size, drop_partial_minibatch (optional: skip an epoch's partial
+last minibatch; default False). A subclass sets in __init__ (in the order that fixes its
 parameter initialisation): self.actor, self.critic, self.scaler (or None), and calls
 `self.start_rollouts()`; it implements `rollout_step`, `policy_loss` and `optimizers`.
 """
@@ -65,7 +66,8 @@ class OnPolicyMethod(Method):
         """Index tensors over the n flattened env steps: update_epochs random permutations cut into
         batch_size pieces (methods with another sample space, e.g. DPPO's (env step, denoising step)
         pairs, override this and interpret idx in their losses)."""
-        return minibatches(n, self.cfg.batch_size, self.cfg.update_epochs, self.ctx.generator)
+        return minibatches(n, self.cfg.batch_size, self.cfg.update_epochs, self.ctx.generator,
+                           getattr(self.cfg, "drop_partial_minibatch", False))
 
     def value_loss(self, obs: torch.Tensor, ret: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
         """0.5 * mean (V(obs[idx]) - ret[idx])^2."""

@@ -60,12 +60,14 @@ def optimizer_step(loss, optimizers, counters, clip_params=None, max_grad_norm: 
     counters.grad_steps += 1
 
 
-def minibatches(n: int, size: int, epochs: int, generator: torch.Generator):
-    """Yield index tensors of `size` (the last one of an epoch may be smaller) over `epochs` random
-    permutations of range(n). Breaking out of the loop stops all epochs."""
+def minibatches(n: int, size: int, epochs: int, generator: torch.Generator, drop_last: bool = False):
+    """Yield index tensors of `size` over `epochs` random permutations of range(n). The last one of an
+    epoch may be smaller; with drop_last it is skipped (max(1, n // size) minibatches an epoch, as DPPO's
+    agents: with n < size the one minibatch is all of n). Breaking out of the loop stops all epochs."""
     for _ in range(epochs):
         perm = torch.randperm(n, generator=generator)
-        for start in range(0, n, size):
+        starts = range(0, max(1, n // size) * size, size) if drop_last else range(0, n, size)
+        for start in starts:
             yield perm[start:start + size]
 
 

@@ -142,6 +142,15 @@ class DLPO(GroupPGMethod):
             stats["bc_loss"] = bc.item()
         return loss, {**st, **stats}
 
+    def empty_update_loss(self):
+        """Every group degenerate: no policy-gradient item, but DLPO's denoising term does not depend on
+        the rewards, so it still takes its step (once per epoch)."""
+        if self.demos is None:
+            return None
+        bc = self.demo_loss(self.ctx.generator)
+        return self.cfg.demo_coef * bc, {"pg_loss": 0.0, "approx_kl": 0.0, "clipfrac": 0.0, "penalty": 0.0,
+                                         "bc_loss": bc.item()}
+
     # --- the sampler, the update items and their loss (the loop is bench.grouppg's) ----------
     def group_policy_fn(self, obs):
         out = self.actor.sample(obs, self.sampler, generator=self.ctx.generator, timesteps=self.ts)

@@ -46,6 +46,8 @@ class DPPOConfig:
     min_sampling_std: float = 0.1
     min_logprob_std: float = 0.1
     critic_dims: tuple[int, ...] = (256, 256, 256)
+    critic_residual: bool = True  # DPPO's CriticObs(residual_style=True): its ResidualMLP
+    drop_partial_minibatch: bool = True  # DPPO's agents train total // batch_size minibatches ("skip last ones")
 
 
 def clip_schedule(n_steps: int, base: float, final: float, rate: float = 3.0) -> torch.Tensor:
@@ -69,7 +71,9 @@ class DPPO(OnPolicyMethod):
     policy_family = "diffusion"
     presets = {
         "manipulation": {"n_envs": 50, "gamma": 0.999, "batch_size": 7_500, "update_epochs": 10,
-                         "clip_base": 0.001, "clip": 0.01, "critic_warmup_iters": 2},
+                         "clip_base": 0.001, "clip": 0.01, "critic_warmup_iters": 1},
+        # critic_warmup_iters 1: the reference's n_critic_warmup_itr 2 counts its iteration 0, which only
+        # evaluates (itr % val_freq == 0), so it makes one critic-only update
     }
 
     def __init__(self, cfg: DPPOConfig, ctx):
@@ -82,7 +86,7 @@ class DPPO(OnPolicyMethod):
         self.frozen = self.actor.frozen_copy()
         self.sampler = SamplerConfig("ddpm", min_sampling_std=cfg.min_sampling_std,
                                      min_logprob_std=cfg.min_logprob_std)
-        self.critic = Critic(ctx.policy_spec.obs_dim, cfg.critic_dims)
+        self.critic = Critic(ctx.policy_spec.obs_dim, cfg.critic_dims, residual=cfg.critic_residual)
         self.actor_opt = torch.optim.Adam(self.actor.net.parameters(), lr=cfg.actor_lr)
         self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.critic_lr)
         self.start_rollouts()
@@ -104,7 +108,7 @@ class DPPO(OnPolicyMethod):
     # minibatches sample (env step, trained denoising step) pairs p: env step p // K', step p % K' (0 = noisiest)
     def minibatch_indices(self, n):
         return minibatches(n * self.cfg.ft_denoising_steps, self.cfg.batch_size, self.cfg.update_epochs,
-                           self.ctx.generator)
+                           self.ctx.generator, self.cfg.drop_partial_minibatch)
 
     def value_loss(self, obs, ret, p):
         return pair_value_loss(self.critic, obs, ret, p // self.cfg.ft_denoising_steps)

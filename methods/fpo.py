@@ -1,12 +1,16 @@
 """FPO (McAllister et al. 2025): PPO for a flow policy, with the likelihood ratio replaced by the
 exponentiated difference of conditional-flow-matching losses.
 
-For every executed chunk a (sampled by the policy's ODE from x_0 ~ N(0, I)), N_mc draws
-(t_j, eps_j) ~ U[0, 1) x N(0, I) are stored at rollout with their losses under the rollout parameters,
-    l_j(theta) = mean over executed chunk elements of ||v_theta(t_j a + (1 - t_j) eps_j, t_j, s) - (a - eps_j)||^2,
-and the update uses the same draws in every epoch:
+For every executed chunk a (sampled by the policy's ODE from x_0 ~ N(0, I)), N_mc draws (t_j, eps_j)
+are stored at rollout with their losses under the rollout parameters, and the update uses the same
+draws in every epoch. As the FPO playground's defaults, t_j is drawn uniformly from the sampler's grid
+{t_i} = {i/K} (`t_sampler="grid"`; "uniform": t ~ U[0, 1)) and the loss scores the noise the velocity
+implies (`cfm_target="eps"`, the playground's "u_but_supervise_as_eps"):
+    l_j(theta) = mean over executed chunk elements of t_j^2 ||v_theta(t_j a + (1 - t_j) eps_j, t_j, s) - (a - eps_j)||^2
+(`cfm_target="velocity"` drops the t_j^2 weight: the plain velocity error). Ratios:
     ratio_mode "averaged" (FPO):   r = exp(mean_j l_j(theta_old) - mean_j l_j(theta)), one ratio per env step;
-    ratio_mode "per_sample" (FPO++): r_j = exp(l_j(theta_old) - l_j(theta)), every draw its own clipped term.
+    ratio_mode "per_sample" (FPO++): r_j = exp(clip(l_j(theta_old) - l_j(theta), +-per_sample_log_ratio_clip)),
+                                     every draw its own clipped term (the playground's clip is 3).
 PPO's clip, a critic with GAE, no entropy term; evaluation runs the same ODE, noise free.
 FPO++'s safeguards are options (off by default, vanilla FPO has none): `loss_clamp` (hard clamp of both
 losses, 20 in FPO++ locomotion), `log_ratio_cap` (the log-ratio capped from above with a straight-through
@@ -43,6 +47,9 @@ class FPOConfig:
     gae_lambda: float = 0.95
     clip: float = 0.05  # FPO's playground
     n_mc: int = 8  # (t, eps) draws per action
+    cfm_target: Literal["eps", "velocity"] = "eps"  # playground: output_mode="u_but_supervise_as_eps"
+    t_sampler: Literal["grid", "uniform"] = "grid"  # playground: discretize_t_for_training=True
+    per_sample_log_ratio_clip: float | None = 3.0  # per_sample mode only (the playground's +-3)
     ratio_mode: Literal["averaged", "per_sample"] = "averaged"
     cfm_scope: Literal["executed", "chunk"] = "executed"  # which chunk steps the CFM loss covers
     action_perturb_std: float = 0.0  # Gaussian noise on the executed chunk (FPO++ locomotion: 0.02)
@@ -54,14 +61,25 @@ class FPOConfig:
     reward_scaling: bool = True
     critic_warmup_iters: int = 0
     critic_dims: tuple[int, ...] = (256, 256, 256)
+    critic_residual: bool = False  # the FPO playground's critic is a plain MLP
 
 
-def fpo_ratio(loss_new: torch.Tensor, loss_old: torch.Tensor, mode: str) -> torch.Tensor:
+def fpo_ratio(loss_new: torch.Tensor, loss_old: torch.Tensor, mode: str, per_sample_clip: float | None = None
+              ) -> torch.Tensor:
     """CFM losses (B, N) under the new and the rollout parameters -> log-ratios: (B,) averaged over the
-    draws before the difference, or (B, N) per draw."""
+    draws before the difference, or (B, N) per draw, clamped to +-per_sample_clip (no gradient beyond)."""
     if mode == "averaged":
         return loss_old.mean(1) - loss_new.mean(1)
-    return loss_old - loss_new
+    log_ratio = loss_old - loss_new
+    return log_ratio if per_sample_clip is None else log_ratio.clamp(-per_sample_clip, per_sample_clip)
+
+
+def draw_times(B: int, n: int, grid: torch.Tensor | None, generator: torch.Generator) -> torch.Tensor:
+    """(B, n) CFM times: uniform draws from the sampler's grid (K,) of Euler-step times, or t ~ U[0, 1)
+    when grid is None."""
+    if grid is None:
+        return torch.rand(B, n, generator=generator)
+    return grid[torch.randint(0, len(grid), (B, n), generator=generator)]
 
 
 def clamp_ste(x: torch.Tensor, upper: float) -> torch.Tensor:
@@ -84,12 +102,12 @@ class FPO(OnPolicyMethod):
     eval_sampler = "flow-ode"
     transient = (*OnPolicyMethod.transient, "actor_params")
     later_defaults = {"trust_region": "ppo", "loss_clamp": None, "log_ratio_cap": None}  # the FPO++ options
-    presets = {"manipulation": {"gamma": 0.999, "n_envs": 50, "critic_warmup_iters": 2}}
+    presets = {"manipulation": {"gamma": 0.999, "n_envs": 50, "critic_warmup_iters": 1}}
 
     def __init__(self, cfg: FPOConfig, ctx):
         super().__init__(cfg, ctx)
         self.actor = ctx.policy
-        self.critic = Critic(ctx.policy_spec.obs_dim, cfg.critic_dims)
+        self.critic = Critic(ctx.policy_spec.obs_dim, cfg.critic_dims, residual=cfg.critic_residual)
         self.actor_params = list(self.actor.net.parameters())
         self.actor_opt = torch.optim.Adam(self.actor_params, lr=cfg.actor_lr)
         self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.critic_lr)
@@ -97,7 +115,8 @@ class FPO(OnPolicyMethod):
         self.scaler = RunningReturnStd(cfg.n_envs) if cfg.reward_scaling else None
 
     def cfm(self, obs, actions, t, eps) -> torch.Tensor:
-        return self.actor.cfm_losses(obs, actions, t, eps, executed_only=self.cfg.cfm_scope == "executed")
+        return self.actor.cfm_losses(obs, actions, t, eps, executed_only=self.cfg.cfm_scope == "executed",
+                                     target=self.cfg.cfm_target)
 
     @torch.no_grad()
     def rollout_step(self, obs):
@@ -106,7 +125,7 @@ class FPO(OnPolicyMethod):
         if cfg.action_perturb_std > 0:  # the perturbed chunk is what runs and what the losses score
             actions = (actions + cfg.action_perturb_std * torch.randn(actions.shape, generator=gen)).clamp(-1, 1)
         B = obs.shape[0]
-        t = torch.rand(B, cfg.n_mc, generator=gen)
+        t = draw_times(B, cfg.n_mc, self.actor.times() if cfg.t_sampler == "grid" else None, gen)
         eps = torch.randn(B, cfg.n_mc, *self.actor.shape, generator=gen)
         return actions, {"actions": actions, "t": t, "eps": eps, "cfm_old": self.cfm(obs, actions, t, eps)}
 
@@ -116,7 +135,7 @@ class FPO(OnPolicyMethod):
         old = ex["cfm_old"][i]
         if cfg.loss_clamp is not None:  # hard clamps: no gradient through a clamped loss
             new, old = new.clamp(max=cfg.loss_clamp), old.clamp(max=cfg.loss_clamp)
-        log_ratio = fpo_ratio(new, old, cfg.ratio_mode)
+        log_ratio = fpo_ratio(new, old, cfg.ratio_mode, cfg.per_sample_log_ratio_clip)
         if cfg.log_ratio_cap is not None:
             log_ratio = clamp_ste(log_ratio, cfg.log_ratio_cap)
         a = normalize(adv[i])

@@ -45,6 +45,8 @@ class GaussianPPOConfig:
     reward_scaling: bool = True  # divide rewards by a running std of the discounted return
     critic_dims: tuple[int, ...] = (256, 256, 256)
     critic_activation: str = "mish"
+    critic_residual: bool = True  # DPPO's CriticObs(residual_style=True): its ResidualMLP
+    drop_partial_minibatch: bool = True  # DPPO's agents train total // batch_size minibatches ("skip last ones")
 
 
 @register_method("gaussian_ppo")
@@ -55,13 +57,14 @@ class GaussianPPO(OnPolicyMethod):
     policy_family = "gaussian"
     presets = {
         "manipulation": {"gamma": 0.999, "n_envs": 50, "batch_size": 7_500, "update_epochs": 10,
-                         "critic_warmup_iters": 2},
+                         "critic_warmup_iters": 1},
         # a standard PPO (SB3 / CleanRL defaults): joint log-density, unsquashed mean, std 1, 64x64 tanh
         # networks (policy side: scratch_policy), lr 3e-4, clip 0.2, grad-norm clip 0.5 over all parameters
         "init:scratch": {"clip": 0.2, "logprob_reduce": "sum", "noise_clip": None, "std_init": 1.0,
                          "std_min": 1e-6, "std_max": 1e6, "actor_lr": 3e-4, "critic_lr": 3e-4,
                          "update_epochs": 10, "target_kl": None, "max_grad_norm": 0.5, "grad_clip_scope": "all",
-                         "critic_dims": (64, 64), "critic_activation": "tanh"},
+                         "critic_dims": (64, 64), "critic_activation": "tanh", "critic_residual": False,
+                         "drop_partial_minibatch": False},
     }
     scratch_policy = {"actor_dims": (64, 64), "actor_activation": "tanh", "squash": False}
 
@@ -69,7 +72,7 @@ class GaussianPPO(OnPolicyMethod):
         super().__init__(cfg, ctx)
         self.actor = ctx.policy
         self.actor.set_std_range(cfg.std_init, cfg.std_min, cfg.std_max)
-        self.critic = Critic(ctx.policy_spec.obs_dim, cfg.critic_dims, cfg.critic_activation)
+        self.critic = Critic(ctx.policy_spec.obs_dim, cfg.critic_dims, cfg.critic_activation, cfg.critic_residual)
         # one Adam, two parameter groups: the same update as two optimizers, one call per step
         self.actor_params = list(self.actor.parameters())
         self.clip_param_list = self.actor_params + (list(self.critic.parameters()) if cfg.grad_clip_scope == "all"

@@ -30,6 +30,7 @@ class GRPOConfig:
     sampler_steps: int | None = None  # None = K
     eta: float = 1.0
     adv_mode: Literal["std", "none", "global_std", "quasi_norm"] = "std"
+    adv_std: Literal["population", "unbiased"] = "population"  # group std of adv_mode std (Flow-GRPO: np.std)
     adv_clip: float = 5.0
     score: Literal["auto", "return", "success", "success+return"] = "auto"  # auto: the suite's score rule
     clip: float = 0.01  # matches the mean reduction of log-probs (use ~0.2 with "sum")

@@ -34,6 +34,7 @@ class MixGRPOConfig(GRPOConfig):
     window_stride: int = 1  # s
     window_tau: int | None = None  # iterations per window position; None: 1/12 of the trial (paper: 25 of 300)
     beta: float = 0.0  # the reference script's kl_coeff
+    adv_std: Literal["population", "unbiased"] = "unbiased"  # MixGRPO / DanceGRPO: torch's Tensor.std()
     kl_to: Literal["reference", "old"] = "old"
     init_same_noise: bool = True
     window_schedule: Literal["progressive", "random", "frozen"] = "progressive"

@@ -55,6 +55,8 @@ class NCDPOConfig:
     min_sampling_std: float = 0.1  # std floor of every step; the last step's std defines the likelihood
     min_logprob_std: float = 0.1
     critic_dims: tuple[int, ...] = (256, 256, 256)
+    critic_residual: bool = True  # DPPO's CriticObs(residual_style=True): its ResidualMLP
+    drop_partial_minibatch: bool = True  # DPPO's agents train total // batch_size minibatches ("skip last ones")
 
 
 @register_method("ncdpo")
@@ -64,7 +66,7 @@ class NCDPO(OnPolicyMethod):
     policy_family = "diffusion"
     presets = {
         "manipulation": {"n_envs": 50, "gamma": 0.999, "batch_size": 7_500, "update_epochs": 10,
-                         "critic_warmup_iters": 2},
+                         "critic_warmup_iters": 1},
     }
 
     def __init__(self, cfg: NCDPOConfig, ctx):
@@ -76,7 +78,7 @@ class NCDPO(OnPolicyMethod):
                                      cfg.min_logprob_std, logprob_reduce=cfg.logprob_reduce,
                                      ddim_eps=cfg.ddim_eps)
         self.ts = self.actor.timesteps(self.sampler)
-        self.critic = Critic(ctx.policy_spec.obs_dim, cfg.critic_dims)
+        self.critic = Critic(ctx.policy_spec.obs_dim, cfg.critic_dims, residual=cfg.critic_residual)
         self.actor_opt = torch.optim.Adam(self.actor.net.parameters(), lr=cfg.actor_lr)
         self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.critic_lr)
         self.start_rollouts()

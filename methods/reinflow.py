@@ -56,6 +56,7 @@ class ReinFlowConfig:
     logprob_clip: tuple[float, float] = (-1.0, 1.0)  # of the normalized chain log-prob
     noise_clip: float = 3.0  # step noise truncated at 3 std (the log-prob is the untruncated Gaussian's)
     critic_dims: tuple[int, ...] = (256, 256, 256)
+    critic_residual: bool = True  # ReinFlow's CriticObs(residual_style=True): its ResidualMLP
 
 
 class NoiseNet(nn.Module):
@@ -99,10 +100,11 @@ class ReinFlow(OnPolicyMethod):
     eval_sampler = "flow-ode"
     transient = (*OnPolicyMethod.transient, "actor_params", "planned_iterations")
     presets = {
-        # ReinFlow's robomimic state config (transport): task gamma 0.999, narrower noise, target KL 0.01,
-        # entropy 0.01, 2 critic warm-up iterations, 50 envs, batch 10,000
+        # ReinFlow's robomimic state config (transport): task gamma 0.999, narrower noise from a (128, 128)
+        # noise network, target KL 0.01, entropy 0.01, 50 envs, batch 10,000; its n_critic_warmup_itr 2
+        # is one critic-only update (its iteration 0 only evaluates)
         "manipulation": {"n_envs": 50, "gamma": 0.999, "batch_size": 10_000, "ent_coef": 0.01, "target_kl": 0.01,
-                         "min_std": 0.08, "max_std": 0.14, "critic_warmup_iters": 2},
+                         "min_std": 0.08, "max_std": 0.14, "noise_dims": (128, 128), "critic_warmup_iters": 1},
     }
 
     def __init__(self, cfg: ReinFlowConfig, ctx):
@@ -110,7 +112,7 @@ class ReinFlow(OnPolicyMethod):
         self.actor = ctx.policy
         self.noise = NoiseNet(self.actor.cfg.flow_time_dim + ctx.policy_spec.obs_dim, self.actor.shape, cfg.noise_dims,
                               cfg.noise_activation, cfg.min_std, cfg.max_std)
-        self.critic = Critic(ctx.policy_spec.obs_dim, cfg.critic_dims)
+        self.critic = Critic(ctx.policy_spec.obs_dim, cfg.critic_dims, residual=cfg.critic_residual)
         self.actor_params = [*self.actor.net.parameters(), *self.noise.parameters()]
         self.actor_opt = torch.optim.AdamW(self.actor_params, lr=cfg.actor_lr, weight_decay=0.0)
         self.critic_opt = torch.optim.AdamW(self.critic.parameters(), lr=cfg.critic_lr,
@@ -187,10 +189,11 @@ class ReinFlow(OnPolicyMethod):
         return self.actor_params
 
     def end_iteration(self):
-        """After the update, learn_decay moves the upper noise bound: the next rollout uses it."""
+        """After the update, learn_decay moves the upper noise bound: the next rollout uses it. The
+        schedule is indexed by the 0-based number of the iteration just finished, as the reference's."""
         cfg = self.cfg
         if cfg.noise_schedule == "learn_decay":
-            self.max_std = decayed_max_std(self.iteration, self.planned_iterations, cfg.min_std, cfg.max_std,
+            self.max_std = decayed_max_std(self.iteration - 1, self.planned_iterations, cfg.min_std, cfg.max_std,
                                            cfg.max_noise_hold_ratio, cfg.max_noise_decay_ratio)
             self.noise.set_range(cfg.min_std, self.max_std)
         return {"max_std": self.max_std}

@@ -166,7 +166,7 @@ def test_fpo_estimator_is_one_at_theta_old_and_its_gradient_is_the_cfm_gradient(
         surrogate = -(a * log_ratio.exp()).mean()
         params = list(method.actor.net.parameters())
         got = torch.autograd.grad(surrogate, params)
-        losses = method.actor.cfm_losses(obs, ex["actions"], ex["t"], ex["eps"])
+        losses = method.actor.cfm_losses(obs, ex["actions"], ex["t"], ex["eps"], target=method.cfg.cfm_target)
         weights = adv[:, None].expand_as(losses) / losses.numel()
         want = torch.autograd.grad((weights * losses).sum(), params)
         for g, w in zip(got, want):
@@ -225,5 +225,65 @@ def test_fpo_safeguards_change_nothing_at_theta_old_and_run():
         loss, st = method.policy_loss(obs, ex, torch.randn(12), torch.arange(12))
         assert st["abs_log_ratio"] == 0.0 and st["clipfrac"] == 0.0 and torch.isfinite(loss)
         assert all(math.isfinite(v) for v in method.train_iteration().values())
+    finally:
+        ctx.env.close()
+
+
+def test_fpo_default_loss_is_the_eps_error_t_squared_times_the_velocity_error_on_grid_times():
+    """The playground's defaults: output_mode "u_but_supervise_as_eps" (the implied-noise error, t^2 times
+    the velocity error in this time convention, computed here from its definition) and t on the grid."""
+    method, ctx = _fpo()
+    try:
+        obs = torch.randn(64, ctx.policy_spec.obs_dim)
+        with torch.no_grad():
+            _, ex = method.rollout_step(obs)
+            actor, a, t, eps = method.actor, ex["actions"], ex["t"], ex["eps"]
+            K = actor.K
+            assert torch.equal(t * K, (t * K).round()) and t.min() >= 0 and t.max() <= (K - 1) / K
+            assert len(torch.unique(t)) == K  # every grid point is drawn (64 x 8 draws)
+            B, N = t.shape
+            aa = a[:, None].expand(B, N, *actor.shape)
+            x_t = t[..., None, None] * aa + (1 - t[..., None, None]) * eps
+            v = actor.velocity(x_t.flatten(0, 1), t.flatten(), obs.repeat_interleave(N, 0)).view(B, N, *actor.shape)
+            eps_hat = x_t - t[..., None, None] * v  # the noise the predicted velocity implies
+            n = actor.act_steps
+            eps_err = ((eps_hat - eps) ** 2)[:, :, :n].mean(dim=(2, 3))
+            vel_mse = actor.cfm_losses(obs, a, t, eps, target="velocity")
+            torch.testing.assert_close(ex["cfm_old"], eps_err, atol=1e-6, rtol=1e-5)
+            torch.testing.assert_close(ex["cfm_old"], t**2 * vel_mse, atol=1e-6, rtol=1e-5)
+            assert not torch.allclose(ex["cfm_old"], vel_mse)
+    finally:
+        ctx.env.close()
+    old, ctx = build_method(TrialSpec("toy", "reach", "fpo", 0, "smoke", overrides=(
+        ("cfm_target", "velocity"), ("t_sampler", "uniform"))))
+    try:
+        _, ex = old.rollout_step(torch.randn(8, ctx.policy_spec.obs_dim))
+        assert len(torch.unique(ex["t"])) == ex["t"].numel()  # continuous U[0, 1)
+    finally:
+        ctx.env.close()
+
+
+def test_fpo_per_sample_log_ratio_is_clamped_at_three():
+    new, old = torch.tensor([[0.0, 10.0, 1.0]]), torch.tensor([[5.0, 0.0, 1.5]])
+    assert fpo_ratio(new, old, "per_sample", 3.0).tolist() == [[3.0, -3.0, 0.5]]
+    assert fpo_ratio(new, old, "per_sample", None).tolist() == [[5.0, -10.0, 0.5]]
+    method, ctx = _fpo("per_sample")
+    try:
+        assert method.cfg.per_sample_log_ratio_clip == 3.0
+    finally:
+        ctx.env.close()
+
+
+def test_reinflow_noise_bound_after_the_first_iteration_is_the_schedule_at_zero():
+    method, ctx = build_method(TrialSpec("toy", "reach", "reinflow", 0, "smoke", overrides=(
+        ("max_noise_hold_ratio", 0.0),)))
+    try:
+        cfg = method.cfg
+        method.train_iteration()
+        want = decayed_max_std(0, method.planned_iterations, cfg.min_std, cfg.max_std, 0.0, cfg.max_noise_decay_ratio)
+        assert method.max_std == want == cfg.max_std
+        method.train_iteration()
+        assert method.max_std == decayed_max_std(1, method.planned_iterations, cfg.min_std, cfg.max_std, 0.0,
+                                                 cfg.max_noise_decay_ratio) < cfg.max_std
     finally:
         ctx.env.close()

@@ -96,19 +96,21 @@ class NoiseChain:
     x0: torch.Tensor  # (B, Ta, Da) unclamped final latent (what the last step's log-prob scores)
     chain: torch.Tensor  # (B, S + 1, Ta, Da) latents x_{t_0} .. x_{t_S} (unclamped)
     last_mean: torch.Tensor  # (B, Ta, Da) mean of the last step, a function of every earlier step
-    last_std: torch.Tensor  # (B, Ta, Da) its std, floored at min_sampling_std
+    last_std: torch.Tensor  # (B, Ta, Da) its natural std: draws floor it at min_sampling_std, log-probs
+    # at min_logprob_std
     timesteps: torch.Tensor  # (S + 1,)
 
 
 @dataclass(frozen=True)
 class DiffusionConfig:
     denoising_steps: int = 20  # K
-    denoiser: Literal["mlp", "unet"] = "mlp"  # DPPO's residual MLP, or a 1-D temporal U-Net for long chunks
+    denoiser: Literal["mlp", "unet"] = "mlp"  # DPPO's DiffusionMLP, or a 1-D temporal U-Net for long chunks
     denoiser_dims: tuple[int, ...] = (512, 512, 512)  # MLP widths
     unet_dims: tuple[int, ...] = (64, 128, 256)  # U-Net channels per level
     time_dim: int = 16
     activation: str = "relu"
     residual: bool = True
+    residual_style: Literal["dppo", "post"] = "dppo"  # dppo: DPPO's pre-activation ResidualMLP
     clamp_x0: bool = True
     # Matmul precision of the denoiser. bf16 runs its layers under torch.autocast (fp32 accumulation,
     # bf16 activations; ~2.7x faster updates on CPUs with AMX, ~0.4% relative error in eps). Rollout
@@ -125,7 +127,7 @@ class DiffusionPolicy(nn.Module):
             self.net = DenoiserUNet1D(obs_dim, horizon_steps, act_dim, cfg.unet_dims)
         else:
             self.net = DenoiserMLP(obs_dim, horizon_steps, act_dim, cfg.denoiser_dims, cfg.time_dim,
-                                   cfg.activation, cfg.residual)
+                                   cfg.activation, cfg.residual, cfg.residual_style)
         ab = np.cumprod(1 - cosine_betas(cfg.denoising_steps))
         self.register_buffer("alphas_cumprod", torch.tensor(np.append(ab, 1.0), dtype=torch.float32))
         self.shape = (horizon_steps, act_dim)
@@ -187,7 +189,9 @@ class DiffusionPolicy(nn.Module):
         return mean, std.expand_as(mean)
 
     def gaussian_logprob(self, x_next, mean, std, sc: SamplerConfig) -> torch.Tensor:
-        """Reduced log N(x_next; mean, max(std, floor)^2) over executed steps: (B,)."""
+        """Reduced log N(x_next; mean, max(std, min_logprob_std)^2) over executed steps: (B,). `std` is the
+        step's natural std: the sampling floor (min_sampling_std) shapes the draws, never the likelihood
+        (DPPO's get_logprobs)."""
         std = torch.clamp(std, min=sc.min_logprob_std)
         lp = normal_logprob(x_next, mean, std)
         lp = lp.clamp(*sc.logprob_clip)[:, : self.act_steps]
@@ -221,15 +225,18 @@ class DiffusionPolicy(nn.Module):
             stoch = sc.kind != "ode" and (True if stochastic_mask is None else bool(stochastic_mask[j]))
             t = ts[j].expand(B)
             net = frozen if j < n_frozen else None
-            mean, std = self.step_dist(x, t, ts[j + 1].expand(B), obs, sc, stoch, net)
+            mean, natural_std = self.step_dist(x, t, ts[j + 1].expand(B), obs, sc, stoch, net)
             if train and stoch:
-                std = torch.clamp(std, min=sc.min_sampling_std)
+                std = torch.clamp(natural_std, min=sc.min_sampling_std)
             elif not train:
-                std = torch.zeros_like(std) if j == S - 1 else torch.clamp(std, min=1e-3) * float(stoch)
+                floored = torch.clamp(natural_std, min=1e-3) * float(stoch)
+                std = torch.zeros_like(natural_std) if j == S - 1 else floored
+            else:
+                std = natural_std
             z = torch.randn(x.shape, generator=generator).clamp(-sc.noise_clip, sc.noise_clip)
             x_next = mean + std * z
-            if train and record_logprob:
-                logps.append(self.gaussian_logprob(x_next, mean, std, sc) if stoch else torch.zeros(B))
+            if train and record_logprob:  # scored with the natural std, floored at min_logprob_std only
+                logps.append(self.gaussian_logprob(x_next, mean, natural_std, sc) if stoch else torch.zeros(B))
             x = x_next
             chain.append(x)
         # the chain keeps the unclamped final latent (what its last log-prob scores); only the executed
@@ -259,19 +266,19 @@ class DiffusionPolicy(nn.Module):
         mean = std = x_init
         for j in range(S):
             mean, std = self.step_dist(x, ts[j].expand(B), ts[j + 1].expand(B), obs, sc)
-            std = torch.clamp(std, min=sc.min_sampling_std)
-            x = mean + std * noise[:, j]
+            x = mean + torch.clamp(std, min=sc.min_sampling_std) * noise[:, j]
             chain.append(x)
         return NoiseChain(x.clamp(-1, 1), x, torch.stack(chain, 1), mean, std, ts)
 
     def step_logprob(self, obs, x, x_next, j, sc: SamplerConfig, net: nn.Module | None = None,
                      timesteps: torch.Tensor | None = None):
         """Re-score stored transitions under current parameters. obs (B, obs_dim); x, x_next
-        (B, Ta, Da); j (B,) sampler-step indices -> (logprob (B,), mean (B, Ta, Da), std)."""
+        (B, Ta, Da); j (B,) sampler-step indices -> (logprob (B,), mean (B, Ta, Da), sampling std (B, Ta, Da),
+        the natural std floored at min_sampling_std)."""
         ts = self.timesteps(sc) if timesteps is None else timesteps
         mean, std = self.step_dist(x, ts[j], ts[j + 1], obs, sc, True, net)
         std_s = torch.clamp(std, min=sc.min_sampling_std)
-        return self.gaussian_logprob(x_next, mean, std_s, sc), mean, std_s
+        return self.gaussian_logprob(x_next, mean, std, sc), mean, std_s
 
     def bc_loss(self, obs, a0, generator: torch.Generator | None = None) -> torch.Tensor:
         """Denoising loss MSE(eps, eps_theta(sqrt(ab) a0 + sqrt(1 - ab) eps, k, s)), k uniform."""

@@ -29,18 +29,19 @@ class FlowConfig:
     flow_time_dim: int = 16
     flow_activation: str = "relu"
     flow_residual: bool = True
+    flow_residual_style: Literal["dppo", "post"] = "dppo"  # dppo: the ResidualMLP of ReinFlow's FlowMLP
     time_grid: Literal["euler", "linspace"] = "euler"
 
 
 class FlowPolicy(nn.Module):
-    """v_theta(x_t, t, s) with DPPO's residual MLP as the velocity network (input [chunk, time
-    embedding of t in [0, 1], obs], output a velocity chunk)."""
+    """v_theta(x_t, t, s) with DPPO's residual MLP as the velocity network, as ReinFlow's FlowMLP
+    (input [chunk, time embedding of t in [0, 1], obs], output a velocity chunk)."""
 
     def __init__(self, cfg: FlowConfig, obs_dim: int, act_dim: int, horizon_steps: int, act_steps: int):
         super().__init__()
         self.cfg, self.act_steps, self.shape = cfg, act_steps, (horizon_steps, act_dim)
         self.net = DenoiserMLP(obs_dim, horizon_steps, act_dim, cfg.flow_dims, cfg.flow_time_dim,
-                               cfg.flow_activation, cfg.flow_residual)
+                               cfg.flow_activation, cfg.flow_residual, cfg.flow_residual_style)
         self.nfe = 0  # velocity-network forward passes, per sample
 
     @property
@@ -88,15 +89,19 @@ class FlowPolicy(nn.Module):
         return x, torch.stack(chain, 1)
 
     def cfm_losses(self, obs: torch.Tensor, actions: torch.Tensor, t: torch.Tensor, eps: torch.Tensor,
-                   executed_only: bool = True) -> torch.Tensor:
-        """Per-draw conditional flow-matching losses, ||v_theta(x_t, t, s) - (a - eps)||^2 averaged over
-        the chunk's elements (its executed steps with executed_only). obs (B, obs_dim), actions (B, Ta, Da),
-        t (B, N) float, eps (B, N, Ta, Da) -> (B, N)."""
+                   executed_only: bool = True, target: Literal["velocity", "eps"] = "velocity") -> torch.Tensor:
+        """Per-draw conditional flow-matching losses averaged over the chunk's elements (its executed
+        steps with executed_only). target="velocity": ||v_theta(x_t, t, s) - (a - eps)||^2;
+        target="eps": the error of the noise the velocity implies, eps_hat = x_t - t v_theta, i.e.
+        ||eps_hat - eps||^2 = t^2 ||v_theta - (a - eps)||^2 (zero weight at pure noise, t = 0).
+        obs (B, obs_dim), actions (B, Ta, Da), t (B, N) float, eps (B, N, Ta, Da) -> (B, N)."""
         B, N = t.shape
         a = actions[:, None].expand(B, N, *self.shape)
         x_t = t[..., None, None] * a + (1 - t[..., None, None]) * eps
         v = self.velocity(x_t.flatten(0, 1), t.flatten(), obs.repeat_interleave(N, 0)).view(B, N, *self.shape)
         err = (v - (a - eps)) ** 2
+        if target == "eps":
+            err = t[..., None, None] ** 2 * err
         if executed_only:
             err = err[:, :, : self.act_steps]
         return err.mean(dim=(2, 3))

@@ -21,6 +21,9 @@ class GaussianConfig:
     std_max: float = 0.2
     logprob_clip: tuple[float, float] = (-5.0, 2.0)  # of the mean log-prob, as DPPO's Gaussian baseline
     squash: bool = True  # tanh on the mean (DPPO's Gaussian); False for a standard PPO from scratch
+    # one learned std per action dimension, shared over the chunk (DPPO's Gaussian_MLP), or one per
+    # chunk element (Ta, Da) (this harness before the third fidelity review)
+    std_shape: Literal["action", "chunk"] = "action"
 
 
 class GaussianPolicy(nn.Module):
@@ -28,7 +31,8 @@ class GaussianPolicy(nn.Module):
         super().__init__()
         self.cfg, self.act_steps, self.shape = cfg, act_steps, (horizon_steps, act_dim)
         self.net = mlp(obs_dim, cfg.actor_dims, horizon_steps * act_dim, cfg.actor_activation)
-        self.log_std = nn.Parameter(torch.full((horizon_steps, act_dim), math.log(cfg.std_init)))
+        shape = (act_dim,) if cfg.std_shape == "action" else (horizon_steps, act_dim)
+        self.log_std = nn.Parameter(torch.full(shape, math.log(cfg.std_init)))
         self.nfe = 0  # actor forward passes, per sample
 
     def set_std_range(self, std_init: float, std_min: float, std_max: float) -> None:
@@ -49,6 +53,7 @@ class GaussianPolicy(nn.Module):
         return self
 
     def std(self) -> torch.Tensor:
+        """(Da,) or (Ta, Da) (cfg.std_shape): broadcasts against (B, Ta, Da) chunks."""
         return self.log_std.exp().clamp(self.cfg.std_min, self.cfg.std_max)
 
     def logprob(self, mean: torch.Tensor, actions: torch.Tensor, std: torch.Tensor | None = None,
@@ -64,7 +69,9 @@ class GaussianPolicy(nn.Module):
         return lp.mean(dim=(1, 2)).clamp(*self.cfg.logprob_clip)
 
     def entropy(self) -> torch.Tensor:
-        return (0.5 + 0.5 * math.log(2 * math.pi) + torch.log(self.std()))[: self.act_steps].mean()
+        """Mean per-element entropy over the executed (act_steps x Da) elements."""
+        std = self.std().expand(self.shape)[: self.act_steps]
+        return (0.5 + 0.5 * math.log(2 * math.pi) + torch.log(std)).mean()
 
     def sample(self, obs, generator: torch.Generator | None = None, deterministic: bool = False,
                noise_clip: float | None = None, reduce: Literal["mean", "sum"] = "mean"):

@@ -1,4 +1,4 @@
-"""Networks: MLPs, DPPO-style residual MLP denoiser with sinusoidal time embedding, critic."""
+"""Networks: MLPs, DPPO's residual MLP, the MLP denoiser with sinusoidal time embedding, critics, a 1-D U-Net."""
 
 from __future__ import annotations
 
@@ -71,6 +71,54 @@ def run_on_device(net: nn.Module, *args: torch.Tensor) -> torch.Tensor:
     return net(*(a.to(dev) for a in args)).to(home)
 
 
+class PreActivationBlock(nn.Module):
+    """x + W_n act(... W_1 act(x)): DPPO's pre-activation residual block, two layers (its
+    TwoLayerPreActivationResNetLinear, no normalization) or one (below)."""
+
+    def __init__(self, dim: int, activation: str, layers: int = 2):
+        super().__init__()
+        self.linears = nn.ModuleList(nn.Linear(dim, dim) for _ in range(layers))
+        self.act = ACTIVATIONS[activation]()
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        h = x
+        for lin in self.linears:
+            h = lin(self.act(h))
+        return x + h
+
+
+class ResidualMLP(nn.Module):
+    """DPPO's ResidualMLP: Linear(in, h) -> two-layer pre-activation blocks over the remaining
+    len(dims) - 1 hidden layers -> Linear(h, out); no activation right after the first layer or before
+    the last (the blocks carry them). dims are the hidden widths, all equal: (512, 512, 512) is one
+    block. DPPO accepts only an odd count; with an even one the last block here has one layer."""
+
+    def __init__(self, in_dim: int, dims: tuple[int, ...], out_dim: int, activation: str = "mish"):
+        super().__init__()
+        if len(set(dims)) != 1:
+            raise ValueError(f"a DPPO residual MLP needs equal widths, got {tuple(dims)} "
+                             "(or set its residual style to 'post')")
+        h, rest = dims[0], len(dims) - 1
+        self.inp = nn.Linear(in_dim, h)
+        self.blocks = nn.Sequential(*(PreActivationBlock(h, activation, min(2, rest - i)) for i in range(0, rest, 2)))
+        self.out = nn.Linear(h, out_dim)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.out(self.blocks(self.inp(x)))
+
+
+def body_mlp(in_dim: int, dims: tuple[int, ...], out_dim: int, activation: str, residual: bool,
+             style: str = "dppo") -> nn.Module:
+    """The network behind denoisers and critics: with `residual`, DPPO's pre-activation ResidualMLP
+    (style "dppo") or this harness's earlier post-activation skips (style "post", `mlp(residual=True)`);
+    without, a plain MLP."""
+    if residual and style == "dppo":
+        return ResidualMLP(in_dim, dims, out_dim, activation)
+    if style not in ("dppo", "post"):
+        raise ValueError(f"unknown residual style {style!r}; accepted: dppo, post")
+    return mlp(in_dim, dims, out_dim, activation, residual)
+
+
 class Residual(nn.Module):
     def __init__(self, inner: nn.Module):
         super().__init__()
@@ -94,16 +142,17 @@ class SinusoidalEmbedding(nn.Module):
 
 
 class DenoiserMLP(nn.Module):
-    """eps_theta(x_k, k, s): input [flattened chunk, time embedding, flattened obs history]."""
+    """eps_theta(x_k, k, s): input [flattened chunk, time embedding, flattened obs history]; the body is
+    DPPO's DiffusionMLP (`body_mlp`: residual style "dppo") or the earlier post-activation MLP."""
 
     def __init__(self, obs_dim: int, horizon_steps: int, act_dim: int, dims: tuple[int, ...],
-                 time_dim: int = 16, activation: str = "relu", residual: bool = True):
+                 time_dim: int = 16, activation: str = "relu", residual: bool = True, residual_style: str = "dppo"):
         super().__init__()
         self.shape = (horizon_steps, act_dim)
         self.time = nn.Sequential(SinusoidalEmbedding(time_dim), nn.Linear(time_dim, 2 * time_dim), nn.Mish(),
                                   nn.Linear(2 * time_dim, time_dim))
-        self.body = mlp(horizon_steps * act_dim + time_dim + obs_dim, dims, horizon_steps * act_dim,
-                        activation, residual)
+        self.body = body_mlp(horizon_steps * act_dim + time_dim + obs_dim, dims, horizon_steps * act_dim,
+                             activation, residual, residual_style)
 
     def forward(self, x: torch.Tensor, t: torch.Tensor, obs: torch.Tensor) -> torch.Tensor:
         """x (B, Ta, Da), t (B,) int, obs (B, obs_dim) -> eps (B, Ta, Da)."""
@@ -112,9 +161,12 @@ class DenoiserMLP(nn.Module):
 
 
 class Critic(nn.Module):
-    def __init__(self, obs_dim: int, dims: tuple[int, ...] = (256, 256, 256), activation: str = "mish"):
+    """V(s): a plain MLP, or with `residual` DPPO's CriticObs(residual_style=True) (`ResidualMLP`)."""
+
+    def __init__(self, obs_dim: int, dims: tuple[int, ...] = (256, 256, 256), activation: str = "mish",
+                 residual: bool = False):
         super().__init__()
-        self.net = mlp(obs_dim, dims, 1, activation)
+        self.net = body_mlp(obs_dim, dims, 1, activation, residual)
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         """obs (B, obs_dim) -> V (B,), on obs's device whichever device holds the critic."""
