@@ -11,14 +11,30 @@ _API = {
     "Suite": "bench.suite", "EnvSpec": "bench.suite", "ChunkVecEnv": "bench.suite",
     "Budget": "bench.config", "register_method": "bench.registry", "register_suite": "bench.registry",
     "load_policy": "bench.export", "LoadedPolicy": "bench.export",
-    "SamplerConfig": "bench.policies.diffusion", "gae_targets": "bench.ppo", "clipped_policy_loss": "bench.ppo",
+    "SamplerConfig": "bench.policies.diffusion", "gae_targets": "bench.updates", "clipped_policy_loss": "bench.updates",
     "collect_episodes": "bench.rollout", "StepCollector": "bench.rollout",
     "OnPolicyMethod": "bench.onpolicy", "GroupPGMethod": "bench.grouppg",
     "Critic": "bench.policies.nets", "RunningReturnStd": "bench.advantage",
-    "normalize": "bench.ppo", "minibatches": "bench.ppo", "optimizer_step": "bench.ppo",
-    "group_rollout": "bench.groups", "chain_step_loss": "bench.ppo",
+    "normalize": "bench.updates", "minibatches": "bench.updates", "optimizer_step": "bench.updates",
+    "group_rollout": "bench.groups", "chain_step_loss": "bench.updates",
     "DiffusionPolicy": "bench.policies.diffusion", "GaussianPolicy": "bench.policies.gaussian",
     "FlowPolicy": "bench.policies.flow",
+    # what a suite needs beyond the contract: its episodes and step records, the gymnasium adapter and
+    # observation history, MuJoCo snapshots for bit-exact resume, seeding, hashing and the cache
+    "Episode": "bench.data", "noisy_expert_episode": "bench.data", "cache_dir": "bench.data",
+    "file_sha256": "bench.data", "ChunkStep": "bench.suite", "GymChunkVecEnv": "bench.suite",
+    "ObsHistory": "bench.suite", "wrap_env": "bench.suite", "preserved_global_rng": "bench.suite",
+    "gym_mujoco_snapshot": "bench.snapshot", "gym_mujoco_restore": "bench.snapshot", "mj_state": "bench.snapshot",
+    "mj_restore": "bench.snapshot", "object_state": "bench.snapshot", "restore_object": "bench.snapshot",
+    "generator_from_state": "bench.snapshot", "derive_seed": "bench.seeding", "stable_hash": "bench.config",
+    "note": "bench.progress",
+    # what methods of in-tree quality use: the networks' building blocks, re-scoring and critic helpers,
+    # the demonstrations (DLPO), the frozen-network evaluation parts (DPPO), the critic warm-up stats
+    "mlp": "bench.policies.nets", "ResidualMLP": "bench.policies.nets", "normal_logprob": "bench.policies.nets",
+    "run_on_device": "bench.policies.nets", "LOG_2PI": "bench.policies.nets", "pair_value_loss": "bench.updates",
+    "mean_stats": "bench.updates", "NO_POLICY_STATS": "bench.onpolicy", "EvalParts": "bench.export",
+    "demo_tensors": "bench.pretrain", "get_demos": "bench.pretrain", "split_demos": "bench.pretrain",
+    "UserError": "bench.errors",
 }
 __all__ = ["RESULTS_SCHEMA_VERSION", *_API]
 

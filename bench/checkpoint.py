@@ -15,7 +15,7 @@ from bench.config import stable_hash
 from bench.suite import map_leaves, state_from_tensors, state_to_tensors
 
 if TYPE_CHECKING:
-    from bench.trial import TrialSpec
+    from bench.spec import TrialSpec
 
 
 def checkpoint_path(spec: TrialSpec, chash: str) -> Path | None:

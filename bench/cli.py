@@ -78,6 +78,11 @@ def _parser() -> argparse.ArgumentParser:
     dem.add_argument("--tasks", default=None)
     dem.add_argument("--budget", default="quick")
 
+    chk = sub.add_parser("check", help="run the contract checks on a method or a suite (yours or in the tree)")
+    what = chk.add_mutually_exclusive_group(required=True)
+    what.add_argument("--method", default=None, help="a registered method's name")
+    what.add_argument("--suite", default=None, help="a registered suite's name")
+
     ev = sub.add_parser("eval", help="evaluate an exported policy (<results>/policies/*.pt)")
     ev.add_argument("--policy", required=True, metavar="FILE")
     ev.add_argument("--suite", default=None, help="default: the policy's own")
@@ -219,7 +224,7 @@ def cmd_report(args) -> None:
 
 
 def cmd_merge(args) -> None:
-    from bench.results import merge_dirs
+    from bench.merge import merge_dirs
 
     for d in args.results:
         if not Path(d).is_dir():
@@ -269,7 +274,7 @@ def cmd_perf(args) -> None:
 
         out["scaleout"] = perf_peers.scaleout(log=log)
     if args.report_trials > 0:
-        from bench.perf_report import time_report
+        from bench.report_timing import time_report
 
         secs = time_report(args.report_trials)
         out["report_s"] = {"trials": args.report_trials, "seconds": secs}
@@ -321,12 +326,22 @@ def cmd_eval(args) -> int:
     return 0
 
 
+def cmd_check(args) -> int:
+    from bench.check import method_checks, run_checks, suite_checks
+
+    name, checks = (args.method, method_checks(args.method)) if args.method else (args.suite, suite_checks(args.suite))
+    print(f"bench check {'--method' if args.method else '--suite'} {name}:")
+    failed = run_checks(checks)
+    print(f"{len(checks) - failed} of {len(checks)} checks passed" + ("" if not failed else "; fix the failures above"))
+    return 1 if failed else 0
+
+
 def main(argv: list[str] | None = None) -> int:
     os.environ.setdefault("RAY_AUTH_MODE", "disabled")
     try:
         args = _parser().parse_args(argv)
         handler = {"list": cmd_list, "run": cmd_run, "report": cmd_report, "merge": cmd_merge, "demos": cmd_demos,
-                   "perf": cmd_perf, "eval": cmd_eval}[args.cmd]
+                   "perf": cmd_perf, "eval": cmd_eval, "check": cmd_check}[args.cmd]
         return handler(args) or 0
     except UserError as exc:
         print(f"bench: error: {exc}", file=sys.stderr)

@@ -13,13 +13,7 @@ import torch
 from bench.data import Normalizer
 from bench.rollout import evaluate
 from bench.seeding import derive_seed
-from bench.suite import ObsHistory
-
-
-def wrap_env(env, env_spec):
-    """Apply the trial's chunk override and, for To > 1, observation history to a suite's env."""
-    env.spec = env_spec  # act_steps may be overridden (ChunkConfig); obs_dim stays the env's own
-    return ObsHistory(env, env_spec) if env_spec.cond_steps > 1 else env
+from bench.suite import wrap_env
 
 
 class Evaluator:
@@ -27,7 +21,7 @@ class Evaluator:
     env_spec: the env's spec with the trial's chunk settings (observation history is applied here)."""
 
     def __init__(self, suite, task: str, env_spec, episodes: int, seed: int):
-        n_envs = min(episodes, getattr(suite, "max_eval_envs", 64))
+        n_envs = min(episodes, suite.max_eval_envs)
         self.env = wrap_env(suite.make_env(task, n_envs, derive_seed(suite.name, task, "eval-env")), env_spec)
         self.state_ids = derive_seed(suite.name, task, "eval") + np.arange(episodes)
         self.noise_seed = derive_seed(suite.name, task, seed, "eval-noise")

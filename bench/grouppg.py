@@ -27,7 +27,7 @@ import torch
 
 from bench.groups import GroupBatch, group_rollout
 from bench.method import GroupMethod
-from bench.ppo import mean_stats, minibatches, optimizer_step
+from bench.updates import mean_stats, minibatches, optimizer_step
 
 
 class GroupPGMethod(GroupMethod):

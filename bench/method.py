@@ -112,7 +112,9 @@ class Method(ABC):
     # and a test fails on one that is neither (see state_dict)
     transient: ClassVar[tuple[str, ...]] = ("sampler", "collector")
     # the config fields a budget's rollout size sets (Budget.rollout, Suite.budget_overrides): declared, not
-    # matched by name; n_envs is also what the harness builds the training env with (n_envs(cfg))
+    # matched by name; a budget sets those of them that the config has (a method whose config lacks one
+    # runs with its own value there: fair comparisons need them all, and the contract tests say which is
+    # missing); n_envs is also what the harness builds the training env with (n_envs(cfg))
     rollout_fields: ClassVar[tuple[str, ...]] = ("n_envs", "n_steps", "batch_size", "update_epochs")
     # config fields renamed after results were published: {new name: old name}. Config hashes (trial ids)
     # use the old names, so the trials already in results tables keep their ids.
@@ -146,7 +148,7 @@ class Method(ABC):
         Gaussian policies act with their mean, flow policies with their noise-free Euler ODE from a random
         start. Noise comes from `generator` (the harness's evaluator passes its common-random-number
         generator; default: the trial's). A method that fine-tunes another sampler returns it
-        from `eval_sampler_config` (MixGRPO's and Neighbor GRPO's ODE; the README says so) and
+        from `eval_sampler_config` (MixGRPO's and Neighbor GRPO's ODE; docs/reference/methods.md says so) and
         returns more from `eval_parts` when evaluation needs it (DPPO's frozen early steps). Exported
         policies act through the same `bench.export.act_with`, so they reproduce these actions."""
         gen = generator if generator is not None else self.ctx.generator

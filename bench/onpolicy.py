@@ -28,7 +28,7 @@ import numpy as np
 import torch
 
 from bench.method import Method
-from bench.ppo import gae_targets, mean_stats, minibatches, optimizer_step
+from bench.updates import gae_targets, mean_stats, minibatches, optimizer_step
 
 NO_POLICY_STATS = {"pg_loss": 0.0, "approx_kl": 0.0, "clipfrac": 0.0}  # critic warm-up minibatches
 

@@ -14,7 +14,7 @@ from bench.pretrain import PolicySettings
 from bench.registry import METHODS, SUITES
 
 if TYPE_CHECKING:
-    from bench.trial import TrialSpec
+    from bench.spec import TrialSpec
 
 
 def split_overrides(overrides: dict[str, str], method: str) -> tuple[dict[str, str], dict[str, str]]:
@@ -46,7 +46,10 @@ def resolve_config(method_cls, suite, budget: Budget, overrides: dict[str, str],
     names = {f.name for f in fields(cfg)}
     for key in (suite.preset_family, suite.name):
         cfg = apply_overrides(cfg, method_cls.presets.get(key, {}))
-    cfg = apply_overrides(cfg, {k: v for k, v in budget.rollout.items() if k in method_cls.rollout_fields})
+    # the budget's rollout size, for the rollout fields this method's config declares (a plug-in written
+    # against Method alone need not have every field of the templates)
+    sized = set(method_cls.rollout_fields) & names
+    cfg = apply_overrides(cfg, {k: v for k, v in budget.rollout.items() if k in sized})
     user = {k: v for k, v in overrides.items() if strict or k in names}
     prefix = f"{method_cls.name}."
     init = apply_overrides(cfg, user, strict=strict, prefix=prefix).__dict__.get("init")
@@ -91,5 +94,5 @@ def validate_spec(spec: TrialSpec) -> None:
     method_cls = METHODS.get(spec.method)
     resolve_config(method_cls, suite, resolve_budget(suite, spec.budget, dict(spec.overrides)), m_over)
     policy_settings(suite, spec.task, p_over)
-    if method_cls.needs_group_resets and not getattr(suite, "supports_group_resets", True):
+    if method_cls.needs_group_resets and not suite.supports_group_resets:
         raise UserError(f"method {spec.method!r} needs identical-state group resets, which suite {spec.suite!r} lacks")

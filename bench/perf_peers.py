@@ -69,7 +69,7 @@ def dppo_reference_iteration(log=print, device: str = "cpu") -> dict[str, Any]:
             f"sampling {s['sample']:.1f} s, value pass {s['value']:.1f} s, update {s['update']:.1f} s; "
             f"NFE/env step {r['nfe_per_env_step']:.1f}")
         out[precision] = r
-    log("  (the reference implementation's own timing at this config is not measured here; docs/performance.md "
+    log("  (the reference implementation's own timing at this config is not measured here; docs/notes/performance.md "
         "has dated side-by-side runs)")
     return out
 

@@ -13,6 +13,7 @@ import pandas as pd
 
 from bench import RESULTS_SCHEMA_VERSION
 from bench.errors import UserError
+from bench.spec import VOLATILE_COLUMNS
 
 RESULTS_FILE = "results.parquet"
 KEY = ["suite", "task", "method", "seed", "budget", "config_hash"]
@@ -71,7 +72,6 @@ def load(results_dir: Path) -> pd.DataFrame:
 def load_many(dirs: list[Path]) -> pd.DataFrame:
     """Several results directories as one table. A trial found in more than one is kept once when its
     rows agree (timings aside); rows that disagree are a UserError naming the trial and both directories."""
-    from bench.trial import VOLATILE_COLUMNS
 
     tables, seen = [], {}
     for d in dirs:
@@ -90,35 +90,6 @@ def load_many(dirs: list[Path]) -> pd.DataFrame:
         tables.append(df)
     tables = [t for t in tables if len(t)]
     return pd.concat(tables, ignore_index=True) if tables else pd.DataFrame(columns=COLUMNS)
-
-
-def merge_dirs(sources: list[Path], dest: Path) -> int:
-    """Add the trials of `sources` (results and curves) to `dest`, under dest's lock; a trial present in
-    several with different rows is refused before anything is written (load_many). Exported policy files
-    are copied beside. -> the number of trials dest did not have."""
-    import shutil
-
-    from bench.curves import load_curves, merge_curves, write_curves
-
-    dest.mkdir(parents=True, exist_ok=True)
-    with ResultsLock(dest):
-        before = set(load(dest)["trial_id"])
-        table = load_many([dest, *sources])
-        curves = load_curves(dest)
-        for src in sources:
-            new = load_curves(src)
-            new = new[~new["trial_id"].isin(set(curves["trial_id"]))]
-            if len(new):
-                curves = merge_curves(curves, new)
-            for f in (src / "policies").glob("*.pt") if (src / "policies").is_dir() else ():
-                target = dest / "policies" / f.name
-                if not target.exists():
-                    target.parent.mkdir(exist_ok=True)
-                    shutil.copy2(f, target)
-        table = table.sort_values(["trial_id", "eval_index"], kind="stable").reset_index(drop=True)
-        write_curves(dest, curves)  # curves first, as a run writes them: results never point past them
-        write(dest, table)
-    return len(set(table["trial_id"]) - before)
 
 
 def completed_ids(df: pd.DataFrame) -> set[str]:

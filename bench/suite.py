@@ -171,7 +171,7 @@ class ObsHistory(ChunkVecEnv):
 
 
 class GymChunkVecEnv(ChunkVecEnv):
-    """ChunkVecEnv over a list of single gymnasium envs, stepped in-process (IPC costs more than it
+    """ChunkVecEnv over a list of single gymnasium envs (`step`, `close`), stepped in-process (IPC costs more than it
     saves on two cores). `reset_to(env, state_id)` puts one env into the identical state for an id.
     Snapshots need both suite hooks: `snapshot_fn(env) -> dict` (plain data, see bench.snapshot)
     and `restore_fn(env, dict)`, which set_state calls on an env just reset with reset_to(env, 0),
@@ -257,6 +257,12 @@ class Suite(ABC):
     eval_rule: ClassVar[str] = ""  # one line stating the evaluation protocol, written into results
     requires: ClassVar[tuple[tuple[str, str], ...]] = ()  # (module to import, pip requirement) pairs
     task_groups: ClassVar[dict[str, tuple[str, ...]]] = {}  # names --tasks accepts for several tasks
+    max_eval_envs: ClassVar[int] = 64  # at most this many parallel evaluation envs (memory, start-up time)
+    # (camera name, render upside down) for `bench eval --video`; None: a camera the video code prefers
+    video_camera: ClassVar[tuple[str, bool] | None] = None
+    # whether reset(state_ids) gives bitwise-identical initial states to envs with the same id, which
+    # group methods (GRPO and its family) need; a suite that cannot do it sets False and they are refused
+    supports_group_resets: ClassVar[bool] = True
 
     def check_available(self) -> None:
         """Raise UserError naming the first missing optional dependency in `requires`, if any."""
@@ -347,3 +353,10 @@ def preserved_global_rng():
         yield
     finally:
         random.setstate(states[0]), np.random.set_state(states[1]), torch.set_rng_state(states[2])
+
+
+def wrap_env(env, env_spec):
+    """Apply the trial's chunk override and, for To > 1, observation history to a suite's env
+    (training and evaluation envs alike)."""
+    env.spec = env_spec  # act_steps may be overridden (ChunkConfig); obs_dim stays the env's own
+    return ObsHistory(env, env_spec) if env_spec.cond_steps > 1 else env

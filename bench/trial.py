@@ -7,7 +7,7 @@ import math
 import platform
 import time
 import traceback
-from dataclasses import asdict, dataclass
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
@@ -18,7 +18,7 @@ from bench.checkpoint import checkpoint_path, load_checkpoint, save_checkpoint
 from bench.curves import curve_row, run_name, trial_log
 from bench.data import Normalizer
 from bench.device import move_nets, resolve_device
-from bench.evaluation import Evaluator, wrap_env
+from bench.evaluation import Evaluator
 from bench.export import EvalParts, policy_blob, save_blob
 from bench.memory import memory_limit
 from bench.method import EVAL_SAMPLER, TrialContext
@@ -27,32 +27,8 @@ from bench.pretrain import build_policy, pretrain
 from bench.results import trial_id
 from bench.rollout import Counters
 from bench.seeding import derive_seed, seed_everything
-from bench.suite import stacked_spec, state_from_tensors
-
-# the only columns that differ between identical runs
-TIMING_COLUMNS = ("wall_s", "eval_s", "pretrain_s", "finished_at")
-VOLATILE_COLUMNS = TIMING_COLUMNS + ("attempts",)  # ... and between runs where Ray lost a worker
-
-
-@dataclass(frozen=True)
-class TrialSpec:
-    suite: str
-    task: str
-    method: str
-    seed: int
-    budget: str
-    overrides: tuple[tuple[str, str], ...] = ()  # raw --set items (k, method.k, policy.k), sorted
-    threads: int = 1
-    device: str = "cpu"  # cpu | cuda | cuda:N | auto (cuda when available); see resolve_device
-    checkpoint_dir: str = ""  # where the trial checkpoints at every evaluation ("" = never)
-    memory_mb: float | None = None  # resident-memory limit of the trial's process (bench.memory)
-    log: tuple[str, ...] = ()  # live loggers (bench.curves.LOGGERS)
-    log_dir: str = ""  # where they write, one run per trial
-    export_dir: str = ""  # where the final (and the pretrained) policy is exported ("" = nowhere)
-
-    @property
-    def label(self) -> str:
-        return f"{self.suite}/{self.task}/{self.method}/seed{self.seed}"
+from bench.spec import TrialSpec
+from bench.suite import stacked_spec, state_from_tensors, wrap_env
 
 
 def versions() -> dict[str, str]:
@@ -105,7 +81,7 @@ def _build(spec: TrialSpec):
     if from_scratch:
         policy = build_policy(method_cls.policy_family, settings, policy_spec)
         # raw observations, as a standard PPO: dividing gym's by the fixed obs box (10) kept PPO from
-        # scratch at a third of SB3's Hopper return (docs/ppo-scratch-vs-sb3.md)
+        # scratch at a third of SB3's Hopper return (docs/notes/ppo-scratch-vs-sb3.md)
         d = policy_spec.obs_dim
         normalizer = Normalizer.from_bounds((-1.0,) * d, (1.0,) * d, policy_spec.act_dim)
         pre_info, pretrain_s = {"init": "scratch", "observations": "raw"}, 0.0

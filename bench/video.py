@@ -39,7 +39,7 @@ def camera(model, suite) -> tuple[int | str, bool]:
     """(camera, flip upside down): the suite's `video_camera` if it names one, else a preferred name."""
     import mujoco
 
-    if getattr(suite, "video_camera", None):
+    if suite.video_camera:
         return suite.video_camera
     names = {mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_CAMERA, i) for i in range(model.ncam)}
     return next((c for c in CAMERAS if c in names), 0 if model.ncam else -1), False
@@ -68,9 +68,8 @@ def record(policy, suite, task: str, state_ids: np.ndarray, out_dir: Path, seed:
     success on success-scored suites) -> [(path, frames written)]."""
     import mujoco
 
-    from bench.evaluation import wrap_env
     from bench.seeding import derive_seed
-    from bench.suite import ObsHistory
+    from bench.suite import ObsHistory, wrap_env
 
     out_dir.mkdir(parents=True, exist_ok=True)
     env = wrap_env(suite.make_env(task, 1, derive_seed(suite.name, task, "video-env")), policy.env_spec)

@@ -29,11 +29,7 @@ from typing import Literal
 import numpy as np
 import torch
 
-from bench.grouppg import GroupPGMethod
-from bench.policies.diffusion import SamplerConfig
-from bench.ppo import chain_step_loss
-from bench.pretrain import demo_tensors, get_demos, split_demos
-from bench.registry import register_method
+from bench import GroupPGMethod, SamplerConfig, chain_step_loss, demo_tensors, get_demos, register_method, split_demos
 
 
 @dataclass(frozen=True)
@@ -51,7 +47,7 @@ class DLPOConfig:
     logprob_reduce: Literal["mean", "sum"] = "mean"
     ddim_eps: Literal["from_x0", "raw"] = "from_x0"  # DDIM direction term: noise implied by the clamped x0 (DPPO)
     alpha: float = 1.0  # weight of the reward (policy-gradient) term; the paper's alpha = 1
-    demo_coef: float = 0.01  # the paper's beta, weight of the denoising term (paper: 1; docs/methods.md: why 0.01)
+    demo_coef: float = 0.01  # the paper's beta, weight of the denoising term (paper: 1; docs/reference/methods.md)
     penalty_mode: Literal["additive", "reward_shaping"] = "additive"
     bc_batch_size: int = 256  # demo chunks per minibatch for the additive denoising term
     actor_lr: float = 1e-4
@@ -72,7 +68,7 @@ def batch_advantages(scores: np.ndarray, clip: float, eps: float = 1e-8) -> np.n
 class DLPO(GroupPGMethod):
     Config = DLPOConfig
     transient = (*GroupPGMethod.transient, "demos")  # the training split of the cached demos
-    hash_aliases = {"demo_coef": "beta"}  # first published as `beta`, now only GRPO's and MixGRPO's KL weight
+    hash_aliases = {"demo_coef": "beta"}  # first published as `beta` (the paper's name): trial ids keep it
     later_defaults = {"ddim_eps": "from_x0"}  # added later; its default ddpm sampler never reads it
     policy_family = "diffusion"
     def __init__(self, cfg: DLPOConfig, ctx):

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from bench.registry import register_method
+from bench import register_method
 from methods.dlpo import DLPO, DLPOConfig
 
 

@@ -14,13 +14,18 @@ from dataclasses import dataclass
 
 import torch
 
-from bench.advantage import RunningReturnStd
-from bench.export import EvalParts
-from bench.onpolicy import OnPolicyMethod
-from bench.policies.diffusion import SamplerConfig
-from bench.policies.nets import Critic
-from bench.ppo import chain_step_loss, minibatches, normalize, pair_value_loss
-from bench.registry import register_method
+from bench import (
+    Critic,
+    EvalParts,
+    OnPolicyMethod,
+    RunningReturnStd,
+    SamplerConfig,
+    chain_step_loss,
+    minibatches,
+    normalize,
+    pair_value_loss,
+    register_method,
+)
 
 
 @dataclass(frozen=True)

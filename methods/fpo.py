@@ -16,7 +16,7 @@ FPO++'s safeguards are options (off by default, vanilla FPO has none): `loss_cla
 losses, 20 in FPO++ locomotion), `log_ratio_cap` (the log-ratio capped from above with a straight-through
 gradient, 10 there) and `trust_region="aspo"` (PPO's clip where A > 0, SPO's
 r A - |A| / (2 clip) (r - 1)^2 where A <= 0).
-Readings and deviations: docs/methods.md, "FPO".
+Readings and deviations: docs/reference/methods.md, "FPO".
 """
 
 from __future__ import annotations
@@ -26,17 +26,13 @@ from typing import Literal
 
 import torch
 
-from bench.advantage import RunningReturnStd
-from bench.onpolicy import OnPolicyMethod
-from bench.policies.nets import Critic
-from bench.ppo import clipped_policy_loss, normalize
-from bench.registry import register_method
+from bench import Critic, OnPolicyMethod, RunningReturnStd, clipped_policy_loss, normalize, register_method
 
 
 @dataclass(frozen=True)
 class FPOConfig:
     # No FPO reference config exists for these suites; rollout and critic follow the harness's on-policy
-    # methods, the estimator and clip follow the FPO paper's code (docs/methods.md, "FPO").
+    # methods, the estimator and clip follow the FPO paper's code (docs/reference/methods.md, "FPO").
     n_envs: int = 40
     n_steps: int = 500
     update_epochs: int = 10

@@ -12,11 +12,7 @@ from typing import Literal
 
 import torch
 
-from bench.advantage import RunningReturnStd
-from bench.onpolicy import OnPolicyMethod
-from bench.policies.nets import Critic
-from bench.ppo import clipped_policy_loss, normalize
-from bench.registry import register_method
+from bench import Critic, OnPolicyMethod, RunningReturnStd, clipped_policy_loss, normalize, register_method
 
 
 @dataclass(frozen=True)

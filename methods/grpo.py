@@ -3,7 +3,7 @@
 No critic. Each iteration: n_groups initial states x G episodes with a stochastic sampler; each
 episode's score is normalized within its group; the advantage is broadcast to every env step and
 every trained denoising step of that episode; PPO clip per step, averaged over trained steps, plus
-beta x the closed-form KL to the frozen pretrained denoiser. As Flow-GRPO and DanceGRPO, the last
+kl_coef x the closed-form KL to the frozen pretrained denoiser. As Flow-GRPO and DanceGRPO, the last
 denoising step (std ~0 before the floor) is never trained.
 Our adaptation: an "image" is an episode; chunks of one episode share its advantage.
 """
@@ -16,10 +16,7 @@ from typing import Literal
 import numpy as np
 import torch
 
-from bench.grouppg import GroupPGMethod
-from bench.policies.diffusion import SamplerConfig
-from bench.ppo import chain_step_loss
-from bench.registry import register_method
+from bench import GroupPGMethod, SamplerConfig, chain_step_loss, register_method
 
 
 @dataclass(frozen=True)
@@ -37,7 +34,7 @@ class GRPOConfig:
     logprob_reduce: Literal["mean", "sum"] = "mean"
     ddim_eps: Literal["from_x0", "raw"] = "from_x0"  # DDIM direction term: noise implied by the clamped x0 (DPPO)
     timestep_fraction: float = 1.0  # random subset of stochastic steps trained per sample (DanceGRPO: 0.6)
-    beta: float = 0.01  # KL weight (Flow-GRPO 0.01-0.04); 0 disables it
+    kl_coef: float = 0.01  # KL weight, Flow-GRPO's beta (0.01-0.04); 0 disables it
     kl_to: Literal["reference", "old"] = "reference"  # KL to the frozen pretrained policy, or to the rollout policy
     init_same_noise: bool = False  # group members share each chunk's initial noise x_K
     actor_lr: float = 1e-4
@@ -53,10 +50,11 @@ class GRPO(GroupPGMethod):
     Config = GRPOConfig
     policy_family = "diffusion"
     transient = (*GroupPGMethod.transient, "ts", "mask")  # this iteration's sampling plan, set at its start
+    hash_aliases = {"kl_coef": "beta"}  # first published as `beta` (Flow-GRPO's name): trial ids keep it
     def __init__(self, cfg, ctx):
         super().__init__(cfg, ctx)
         self.actor = ctx.policy
-        self.reference = self.actor.frozen_copy() if cfg.beta > 0 and cfg.kl_to == "reference" else None
+        self.reference = self.actor.frozen_copy() if cfg.kl_coef > 0 and cfg.kl_to == "reference" else None
         self.sampler = SamplerConfig(cfg.sampler, cfg.sampler_steps, cfg.eta, cfg.min_sampling_std,
                                      cfg.min_logprob_std, logprob_reduce=cfg.logprob_reduce,
                                      ddim_eps=cfg.ddim_eps)
@@ -105,4 +103,4 @@ class GRPO(GroupPGMethod):
         obs, adv, chain, old_logp, js = data
         e, j = p // js.shape[1], js.flatten()[p]
         return chain_step_loss(self.actor, self.sampler, obs[e], chain[e, j], chain[e, j + 1], j, old_logp[e, j],
-                               adv[e], cfg.clip, self.ts, self.reference, cfg.beta, cfg.kl_to)
+                               adv[e], cfg.clip, self.ts, self.reference, cfg.kl_coef, cfg.kl_to)

@@ -21,9 +21,7 @@ from typing import Literal
 import numpy as np
 import torch
 
-from bench.policies.diffusion import SamplerConfig
-from bench.registry import register_method
-from bench.seeding import derive_seed
+from bench import SamplerConfig, derive_seed, register_method
 from methods.grpo import GRPO, GRPOConfig
 
 
@@ -33,7 +31,7 @@ class MixGRPOConfig(GRPOConfig):
     window_size: int = 4  # w (paper: 4 of 25 steps)
     window_stride: int = 1  # s
     window_tau: int | None = None  # iterations per window position; None: 1/12 of the trial (paper: 25 of 300)
-    beta: float = 0.0  # the reference script's kl_coeff
+    kl_coef: float = 0.0  # the reference script's kl_coeff
     adv_std: Literal["population", "unbiased"] = "unbiased"  # MixGRPO / DanceGRPO: torch's Tensor.std()
     kl_to: Literal["reference", "old"] = "old"
     init_same_noise: bool = True

@@ -22,12 +22,16 @@ from typing import Literal
 
 import torch
 
-from bench.advantage import RunningReturnStd
-from bench.onpolicy import NO_POLICY_STATS, OnPolicyMethod
-from bench.policies.diffusion import SamplerConfig
-from bench.policies.nets import Critic
-from bench.ppo import clipped_policy_loss, normalize
-from bench.registry import register_method
+from bench import (
+    NO_POLICY_STATS,
+    Critic,
+    OnPolicyMethod,
+    RunningReturnStd,
+    SamplerConfig,
+    clipped_policy_loss,
+    normalize,
+    register_method,
+)
 
 
 @dataclass(frozen=True)

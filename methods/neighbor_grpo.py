@@ -17,9 +17,7 @@ from typing import Literal
 
 import torch
 
-from bench.grouppg import GroupPGMethod
-from bench.policies.diffusion import SamplerConfig
-from bench.registry import register_method
+from bench import GroupPGMethod, SamplerConfig, register_method
 
 
 @dataclass(frozen=True)

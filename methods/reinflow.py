@@ -8,7 +8,7 @@ the chain's log-density is exact:
 step, exp(L_new - L_old), enters PPO's clip; the entropy of every transition (and of x_0), normalized
 the same way, is a bonus. Evaluation runs the noise-free ODE.
 Rollouts store x_0 .. x_K with the last latent clamped to [-1, 1], as the reference: that clamped value
-is executed and scored. Readings and deviations: docs/methods.md, "ReinFlow".
+is executed and scored. Readings and deviations: docs/reference/methods.md, "ReinFlow".
 """
 
 from __future__ import annotations
@@ -20,11 +20,19 @@ from typing import Literal
 import torch
 from torch import nn
 
-from bench.advantage import RunningReturnStd
-from bench.onpolicy import OnPolicyMethod
-from bench.policies.nets import LOG_2PI, Critic, mlp, normal_logprob, run_on_device
-from bench.ppo import clipped_policy_loss, minibatches, normalize
-from bench.registry import register_method
+from bench import (
+    LOG_2PI,
+    Critic,
+    OnPolicyMethod,
+    RunningReturnStd,
+    clipped_policy_loss,
+    minibatches,
+    mlp,
+    normal_logprob,
+    normalize,
+    register_method,
+    run_on_device,
+)
 
 
 @dataclass(frozen=True)

@@ -4,7 +4,7 @@
 # Days of compute on a 2-core machine, so it goes seed by seed (every method and suite gets seed 0 before
 # any gets seed 1) and is resumable: Ctrl-C stops it cleanly, rerunning continues where it stopped, and a
 # method added later (a new file or plug-in) runs only its own trials. Extra arguments go to every
-# `bench run` (e.g. --workers 8, --ray-address HOST:PORT). The report and docs/leaderboard-runs.md are
+# `bench run` (e.g. --workers 8, --ray-address HOST:PORT). The report and docs/results/leaderboard-runs.md are
 # regenerated after each suite that wrote rows.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -22,7 +22,7 @@ for seeds in 1 2 3 4 5; do
     # regenerated only when this step wrote rows (a resume passes finished steps in seconds)
     if [ "$RESULTS/results.parquet" -nt reports/leaderboard/leaderboard.md ]; then
       .venv/bin/bench report --results "$RESULTS" --out reports/leaderboard >/dev/null
-      .venv/bin/python scripts/leaderboard_tables.py "$RESULTS" --runs > docs/leaderboard-runs.md
+      .venv/bin/python scripts/leaderboard_tables.py "$RESULTS" --runs > docs/results/leaderboard-runs.md
     fi
   done
 done

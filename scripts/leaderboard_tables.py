@@ -1,4 +1,7 @@
-"""The README's per-task leaderboard tables and `docs/leaderboard-runs.md`, regenerated from results.
+"""Leaderboard and reference-sweep tables for `docs/results/`, regenerated from results.
+
+The per-task tables of `docs/results/leaderboard.md`, `docs/results/leaderboard-runs.md` and
+`docs/results/reference-sweeps.md`.
 
 Default: one markdown table per group of suites: a row per method, a column per task with the mean
 pretrained score (env step 0) -> the mean final score over the seeds finished there (the count in
@@ -6,12 +9,16 @@ brackets where it differs from the table's usual count), then each suite's mean 
 training NFE per env step per trial. The statistics with intervals are the report's (`bench report`);
 this is the overview.
 
-`--runs`: the per-run view the README's findings count from: every run's start -> final per suite and
-task, how many runs of each method gained, held or fell, and head-to-head counts for method pairs.
+`--runs`: the per-run view the findings in `docs/results/leaderboard.md` count from: every run's start -> final
+per suite and task, how many runs of each method gained, held or fell, and head-to-head counts for method pairs.
+
+`--references`: `docs/results/reference-sweeps.md`, every run of the committed reference sweeps
+(`results/reference-*/`, written by `scripts/reference.sh`).
 
     .venv/bin/python scripts/leaderboard_tables.py results/leaderboard
     .venv/bin/python scripts/leaderboard_tables.py results/leaderboard --tables metaworld,robosuite gym
-    .venv/bin/python scripts/leaderboard_tables.py results/leaderboard --runs > docs/leaderboard-runs.md
+    .venv/bin/python scripts/leaderboard_tables.py results/leaderboard --runs > docs/results/leaderboard-runs.md
+    .venv/bin/python scripts/leaderboard_tables.py results --references > docs/results/reference-sweeps.md
 """
 
 from __future__ import annotations
@@ -25,7 +32,7 @@ import pandas as pd
 from bench.analysis import final_rows, merge_samplers, samplers
 from bench.results import load
 
-# Pairs whose published trends the README weighs: (method, the one it is compared with).
+# Pairs whose published trends the findings weigh: (method, the one it is compared with).
 PAIRS = [("mix_grpo", "grpo"), ("dppo", "gaussian_ppo"), ("dlpo", "dlpo_beta0")]
 # Two final scores (or a start and a final) closer than this, in normalized points, count as level.
 LEVEL = 0.5
@@ -148,7 +155,7 @@ def versus(r: pd.DataFrame, pairs: list[tuple[str, str]]) -> str:
 
 
 def runs_doc(df: pd.DataFrame, source: str) -> str:
-    """The whole of `docs/leaderboard-runs.md` for results rows read from `source`."""
+    """The whole of `docs/results/leaderboard-runs.md` for results rows read from `source`."""
     r = runs(df)
     whole = complete(r)
     intro = (
@@ -169,13 +176,49 @@ def runs_doc(df: pd.DataFrame, source: str) -> str:
     return "\n\n".join(parts) + "\n"
 
 
+# The committed reference sweeps and the commands of scripts/reference.sh that write them.
+REFERENCES = {
+    "reference-toy-quick": "bench run --suite toy --methods all --seeds 3",
+    "reference-gym-hopper-quick": "bench run --suite gym --tasks hopper --methods dppo,gaussian_ppo,ncdpo --seeds 1 "
+                                  "--set budget.env_steps=40000 --set budget.eval_every=8000",
+    "reference-metaworld-quick": "bench run --suite metaworld --methods grpo,dppo (the README's first command), "
+                                 "plus --tasks pick-place-v3 --methods dlpo --seeds 1",
+}
+
+
+def references_doc(results_root: Path) -> str:
+    """The whole of `docs/results/reference-sweeps.md` from `results_root`/reference-*/."""
+    intro = (
+        "Generated from `results/reference-*/` by `scripts/leaderboard_tables.py results --references`; do not "
+        "edit by hand. `bash scripts/reference.sh` reruns these sweeps (each `bench run` resumes) and their "
+        "reports (`reports/reference-*/`). They are small: a change to the code is checked against them, and a "
+        "change that moves their numbers is written in `docs/changelog.md`. Each cell is one run's normalized "
+        "score at env step 0 (the shared checkpoint under the method's own evaluation sampler) -> at its final "
+        "evaluation. One to three seeds: indicative only, never a ranking.")
+    parts = ["# Reference sweeps", textwrap.fill(intro, 108, break_on_hyphens=False)]
+    for name, command in REFERENCES.items():
+        d = results_root / name
+        if not (d / "results.parquet").exists():
+            continue
+        r = runs(load(d))
+        parts += [f"## `results/{name}/`", f"`{command}`"]
+        for suite in sorted(r["suite"].unique()):
+            parts.append(run_tables(r, suite))
+    return "\n\n".join(parts) + "\n"
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("results", type=Path)
     ap.add_argument("--tables", nargs="+", default=["metaworld,robosuite", "gym"],
                     help="one comma-separated list of suites per table")
-    ap.add_argument("--runs", action="store_true", help="print docs/leaderboard-runs.md instead")
+    ap.add_argument("--runs", action="store_true", help="print docs/results/leaderboard-runs.md instead")
+    ap.add_argument("--references", action="store_true",
+                    help="print docs/results/reference-sweeps.md from RESULTS/reference-*/ instead")
     args = ap.parse_args()
+    if args.references:
+        print(references_doc(args.results), end="")
+        return
     if args.runs:
         print(runs_doc(load(args.results), str(args.results)), end="")
         return

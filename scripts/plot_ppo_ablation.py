@@ -1,5 +1,6 @@
-"""Draws docs/ppo-scratch-vs-sb3-fixed.png from docs/ppo-scratch-vs-sb3-ablations.csv: PPO from scratch with raw
-observations (the code on main), SB3 PPO, and the harness before the fix, 5 seeds each, on Hopper-v5."""
+"""Draws docs/notes/ppo-scratch-vs-sb3-fixed.png from docs/notes/ppo-scratch-vs-sb3-ablations.csv: PPO from
+scratch with raw observations (the code on main), SB3 PPO, and the harness before the fix, 5 seeds each,
+on Hopper-v5."""
 import matplotlib
 
 matplotlib.use("Agg")
@@ -7,7 +8,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 import pandas as pd
 
-d = pd.read_csv("docs/ppo-scratch-vs-sb3-ablations.csv")
+d = pd.read_csv("docs/notes/ppo-scratch-vs-sb3-ablations.csv")
 fig, ax = plt.subplots(figsize=(7, 4))
 for variant, label, color in [("ours+rawobs", "gaussian_ppo init=scratch (raw observations, as on main)", "C0"),
                               ("sb3", "SB3 PPO", "C1"), ("ours", "before the fix (observations / 10)", "C7")]:
@@ -22,4 +23,4 @@ ax.set_ylabel("evaluation return (10 episodes, mean action)")
 ax.set_title("Hopper-v5, PPO from scratch: ours vs SB3")
 ax.legend(fontsize=7, loc="upper left")
 fig.tight_layout()
-fig.savefig("docs/ppo-scratch-vs-sb3-fixed.png", dpi=110, metadata={"Software": None})
+fig.savefig("docs/notes/ppo-scratch-vs-sb3-fixed.png", dpi=110, metadata={"Software": None})

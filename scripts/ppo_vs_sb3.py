@@ -1,7 +1,7 @@
 """gaussian_ppo --set init=scratch (the harness's standard PPO) beside stable-baselines3 PPO on gymnasium Hopper-v5
 (gym task `hopper`): same env steps, evaluation every 10,000 env steps on the harness's 10 reset seeds, policy mean.
 
-    .venv/bin/python scripts/ppo_vs_sb3.py [--steps 200000] [--seeds 0,1,2] [--out docs/]
+    .venv/bin/python scripts/ppo_vs_sb3.py [--steps 200000] [--seeds 0,1,2] [--out docs/notes/]
     .venv/bin/python scripts/ppo_vs_sb3.py --report-only   # rebuild csv/png/md from the saved json
 
 Writes <out>/ppo-scratch-vs-sb3.{json,csv,png,md} after every run (a partial sweep leaves a report); the md's
@@ -37,7 +37,7 @@ OVERRIDES = tuple(sorted({"init": "scratch", "n_envs": "1", "n_steps": "2048", "
                           "update_epochs": "10", "policy.horizon_steps": "1", "policy.act_steps": "1"}.items()))
 MILESTONES = (50_000, 100_000, 150_000, 200_000)
 NAME = "ppo-scratch-vs-sb3"
-DIFFERENCES = [  # read from both code bases: SB3 ppo.py / policies.py; gaussian_ppo, gaussian.py, ppo.py, gym.py
+DIFFERENCES = [  # read from both code bases: SB3 ppo.py / policies.py; gaussian_ppo, gaussian.py, updates.py, gym.py
     "Init: SB3 orthogonal (gain sqrt(2) hidden, 0.01 policy head, 1 value head); ours PyTorch's default Linear "
     "init (Kaiming-uniform), so our initial action means are larger (see the step-0 evaluations).",
     "Observations: ours maps the fixed box [-10, 10] to [-1, 1] (obs / 10, unclipped; init=scratch has no demos "
@@ -210,7 +210,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--steps", type=int, default=200_000)
     ap.add_argument("--seeds", default="0,1,2")
-    ap.add_argument("--out", default="docs/")
+    ap.add_argument("--out", default="docs/notes/")
     ap.add_argument("--report-only", action="store_true", help="rebuild csv/png/md from the saved json")
     args = ap.parse_args()
     out, path = Path(args.out), Path(args.out) / f"{NAME}.json"

@@ -1,7 +1,7 @@
 """The shared pretrained policy's score on each real suite's default tasks, for both policy families:
 exactly the env-step-0 evaluation of a seed-0 `quick` trial (GRPO's harness DDPM sampler for the
 diffusion family, the mean for the Gaussian one), from the same cache entries the trials use.
-Writes docs/pretrained-scores.md and .json. Run: .venv/bin/python scripts/pretrained_scores.py [suite ...]"""
+Writes docs/results/pretrained-scores.md and .json. Run: .venv/bin/python scripts/pretrained_scores.py [suite ...]"""
 
 from __future__ import annotations
 
@@ -21,7 +21,7 @@ from bench.registry import SUITES
 from bench.trial import TrialSpec, pretrain_args
 
 FAMILIES = {"diffusion": "grpo", "gaussian": "gaussian_ppo"}  # a method of each family with the harness sampler
-OUT = Path(__file__).resolve().parent.parent / "docs" / "pretrained-scores"
+OUT = Path(__file__).resolve().parent.parent / "docs" / "results" / "pretrained-scores"
 
 
 def score(suite_name: str, task: str, method: str) -> dict:

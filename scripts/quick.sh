@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The main job: the card's command with the embedded defaults, `bench run --suite metaworld --methods grpo,dppo`
+# The first command of the README, with its defaults: `bench run --suite metaworld --methods grpo,dppo`
 # (Meta-World's default tasks, quick budget, 3 seeds, local Ray), results in results/, leaderboard in reports/.
 # Extra arguments go to `bench run` (e.g. --dry-run). The toy sweep is scripts/toy.sh.
 set -euo pipefail

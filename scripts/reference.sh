@@ -9,5 +9,5 @@ run reference-toy-quick --suite toy --methods all --seeds 3
 # the budget of the earlier hopper reference (40k env steps, evaluated every 8k), for a like-for-like comparison
 run reference-gym-hopper-quick --suite gym --tasks hopper --methods dppo,gaussian_ppo,ncdpo --seeds 1 \
     --set budget.env_steps=40000 --set budget.eval_every=8000
-run reference-metaworld-quick --suite metaworld --methods grpo,dppo            # the main job's sweep
+run reference-metaworld-quick --suite metaworld --methods grpo,dppo            # the README's first command
 run reference-metaworld-quick --suite metaworld --tasks pick-place-v3 --methods dlpo --seeds 1

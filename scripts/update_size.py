@@ -18,9 +18,9 @@ import argparse
 import numpy as np
 import torch
 
-from bench.evaluation import wrap_env
 from bench.rollout import collect_episodes
 from bench.seeding import derive_seed
+from bench.suite import wrap_env
 from bench.trial import TrialSpec, build_method
 
 

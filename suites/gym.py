@@ -25,12 +25,21 @@ from pathlib import Path
 
 import numpy as np
 
-from bench.config import Budget, stable_hash
-from bench.data import Episode, cache_dir, file_sha256
-from bench.progress import note
-from bench.registry import register_suite
-from bench.snapshot import gym_mujoco_restore, gym_mujoco_snapshot
-from bench.suite import EnvSpec, GymChunkVecEnv, Suite, preserved_global_rng
+from bench import (
+    Budget,
+    EnvSpec,
+    Episode,
+    GymChunkVecEnv,
+    Suite,
+    cache_dir,
+    file_sha256,
+    gym_mujoco_restore,
+    gym_mujoco_snapshot,
+    note,
+    preserved_global_rng,
+    register_suite,
+    stable_hash,
+)
 
 
 @dataclass(frozen=True)

@@ -18,11 +18,17 @@ from functools import cache
 
 import numpy as np
 
-from bench.config import Budget
-from bench.data import noisy_expert_episode
-from bench.registry import register_suite
-from bench.snapshot import gym_mujoco_restore, gym_mujoco_snapshot
-from bench.suite import EnvSpec, GymChunkVecEnv, Suite, preserved_global_rng
+from bench import (
+    Budget,
+    EnvSpec,
+    GymChunkVecEnv,
+    Suite,
+    gym_mujoco_restore,
+    gym_mujoco_snapshot,
+    noisy_expert_episode,
+    preserved_global_rng,
+    register_suite,
+)
 
 TASKS = (
     "assembly-v3", "basketball-v3", "bin-picking-v3", "box-close-v3", "button-press-topdown-v3",
@@ -114,7 +120,7 @@ def _make(task: str, seed: int):
 class MetaWorldSuite(Suite):
     tasks = TASKS
     # Tasks where the shared pretrained policy leaves room to improve (behaviour-cloned Gaussian success
-    # 0.25 and 0.50, see the README; reach, drawer-open and MT10's easy tasks start near 1.0).
+    # 0.25 and 0.50, docs/reference/suites.md; reach, drawer-open and MT10's easy tasks start near 1.0).
     default_tasks = ("pick-place-v3", "push-v3")
     task_groups = {"MT10": MT10}
     preset_family = "manipulation"
@@ -166,7 +172,7 @@ class MetaWorldSuite(Suite):
 
         self.check_available()
         if episodes % 50:
-            from bench.errors import UserError
+            from bench import UserError
 
             raise UserError(f"Meta-World's official evaluation runs a multiple of 50 episodes (one per goal), "
                             f"got {episodes}")

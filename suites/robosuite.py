@@ -23,11 +23,19 @@ from dataclasses import replace
 
 import numpy as np
 
-from bench.config import Budget
-from bench.data import noisy_expert_episode
-from bench.registry import register_suite
-from bench.snapshot import mj_restore, mj_state, object_state, restore_object
-from bench.suite import EnvSpec, GymChunkVecEnv, Suite, preserved_global_rng
+from bench import (
+    Budget,
+    EnvSpec,
+    GymChunkVecEnv,
+    Suite,
+    mj_restore,
+    mj_state,
+    noisy_expert_episode,
+    object_state,
+    preserved_global_rng,
+    register_suite,
+    restore_object,
+)
 
 # task: (observation dim, horizon)
 TASKS = {"Lift": (60, 100), "Stack": (73, 200), "PickPlaceCan": (64, 200)}
@@ -161,7 +169,7 @@ class ScriptedExpert:
 @register_suite("robosuite")
 class RobosuiteSuite(Suite):
     tasks = tuple(TASKS)
-    # where the shared pretrained policy leaves room (docs/pretrained-scores.md): Lift starts at 94-100%
+    # where the shared pretrained policy leaves room (docs/results/pretrained-scores.md): Lift starts at 94-100%
     default_tasks = ("PickPlaceCan", "Stack")
     preset_family = "manipulation"
     eval_rule = ("one episode per fixed state id (Lift 100, Stack/PickPlaceCan 200 steps); "

@@ -12,9 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from bench.data import Episode
-from bench.registry import register_suite
-from bench.suite import ChunkStep, ChunkVecEnv, EnvSpec, Suite
+from bench import ChunkStep, ChunkVecEnv, EnvSpec, Episode, Suite, register_suite
 
 OBSTACLE, RADIUS, GOAL_TOL, SPEED = np.array([0.5, 0.0]), 0.25, 0.08, 0.08
 ROUTES = {"short": np.array([0.5, 0.34]), "long": np.array([0.5, -0.62])}
@@ -95,7 +93,7 @@ class ToyVecEnv(ChunkVecEnv):
         return {"obs": self.obs.copy(), "t": self.t.copy(), "rng": self._rng.bit_generator.state}
 
     def set_state(self, state):
-        from bench.snapshot import generator_from_state
+        from bench import generator_from_state
 
         self.obs = np.array(state["obs"], dtype=np.float64).reshape(self.num_envs, self.spec.obs_dim)
         self.t = np.array(state["t"], dtype=np.int64).reshape(self.num_envs)

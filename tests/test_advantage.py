@@ -9,8 +9,8 @@ import pytest
 import torch
 
 from bench.advantage import RunningReturnStd, gae, group_advantages
-from bench.ppo import gae_targets
 from bench.rollout import StepBatch
+from bench.updates import gae_targets
 
 T, N, GAMMA, LAM = 37, 5, 0.97, 0.9
 
@@ -79,7 +79,7 @@ class _LinearCritic(torch.nn.Module):
 
 @pytest.mark.parametrize("scaled", [False, True])
 def test_gae_targets_bootstrap_truncation_from_final_obs(scaled):
-    """bench.ppo.gae_targets on a StepBatch: truncated steps bootstrap from V(final_obs), the last step
+    """bench.updates.gae_targets on a StepBatch: truncated steps bootstrap from V(final_obs), the last step
     from V(next_obs), terminated steps from nothing; optional reward scaling applied first."""
     d = 3
     r, _, _, _, term, trunc = _episode_data(7)

@@ -310,3 +310,28 @@ def test_options_added_later_leave_the_hash_of_trials_that_do_not_use_them():
                           "spec": asdict(settings.chunk.apply(suite.spec("reach")))})
     assert config_hash(spec) == before  # the hash FPO's trials had before the FPO++ options existed
     assert config_hash(TrialSpec("toy", "reach", "fpo", 0, "quick", (("loss_clamp", "20"),))) != before
+
+
+def test_a_budget_sets_only_the_rollout_fields_a_plugins_config_declares():
+    """A plug-in written against `Method` alone (the base declares the step-collector rollout fields)
+    whose config has n_envs and n_steps but no batch_size or update_epochs runs under every budget."""
+    from bench.method import Method
+
+    @dataclass(frozen=True)
+    class PlainCfg:
+        n_envs: int = 2
+        n_steps: int = 8
+        lr: float = 1e-3
+        gamma: float = 0.99
+        std_init: float = 0.1
+
+    class Plain(Method):
+        name = "plain"
+        Config = PlainCfg
+
+        def train_iteration(self):
+            return {}
+
+    budget = Budget("fake", 10, 5, 1, 1, 1, 1, {"n_envs": 4, "n_steps": 3, "batch_size": 64, "update_epochs": 2})
+    assert set(Method.rollout_fields) >= {"batch_size", "update_epochs"}
+    assert resolve_config(Plain, FakeSuite(), budget, {}) == PlainCfg(n_envs=4, n_steps=3)

@@ -7,10 +7,10 @@ import numpy as np
 import pytest
 import torch
 
-from bench.ppo import chain_step_loss
 from bench.pretrain import demo_tensors, get_demos
 from bench.seeding import derive_seed
 from bench.trial import TrialSpec, build_method
+from bench.updates import chain_step_loss
 from methods.dlpo import batch_advantages
 
 

@@ -99,7 +99,7 @@ def test_neighbor_candidate_softmax_masks_dead_members():
 
 
 def test_grpo_kl_zero_at_reference_then_positive():
-    method, ctx = build_method(TrialSpec("toy", "bandit", "grpo", 0, "smoke", (("beta", "0.05"),)))
+    method, ctx = build_method(TrialSpec("toy", "bandit", "grpo", 0, "smoke", (("kl_coef", "0.05"),)))
     obs = torch.randn(32, ctx.policy_spec.obs_dim)
     x = torch.randn(32, *method.actor.shape)
     ts = method.actor.timesteps(method.sampler)

@@ -1,4 +1,4 @@
-"""scripts/leaderboard_tables.py: the README's per-task tables from results rows."""
+"""scripts/leaderboard_tables.py: the per-task tables of docs/results/leaderboard.md from results rows."""
 
 import importlib.util
 from pathlib import Path
@@ -59,7 +59,7 @@ def test_runs_view_counts_changes_and_head_to_head_with_a_level_band():
 def test_committed_runs_doc_matches_the_committed_leaderboard():
     root = Path(__file__).parents[1]
     doc = leaderboard_tables.runs_doc(leaderboard_tables.load(root / "results/leaderboard"), "results/leaderboard")
-    assert (root / "docs/leaderboard-runs.md").read_text() == doc
+    assert (root / "docs/results/leaderboard-runs.md").read_text() == doc
 
 
 def test_counts_take_only_seeds_finished_on_every_task_of_the_suite():

@@ -15,8 +15,9 @@ from bench.config import BUDGETS
 from bench.data import Normalizer, noisy_expert_episode
 from bench.groups import budget_plan
 from bench.rollout import StepCollector, evaluate
+from bench.spec import TIMING_COLUMNS
 from bench.suite import ChunkStep, ChunkVecEnv, EnvSpec, GymChunkVecEnv
-from bench.trial import TIMING_COLUMNS, TrialSpec, checkpoint_path, config_hash, run_trial
+from bench.trial import TrialSpec, checkpoint_path, config_hash, run_trial
 
 
 def _without_timing(records):

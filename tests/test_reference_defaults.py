@@ -13,8 +13,8 @@ from bench.groups import GroupBatch
 from bench.overrides import trial_config
 from bench.policies.diffusion import DiffusionConfig, DiffusionPolicy, SamplerConfig
 from bench.policies.nets import ResidualMLP
-from bench.ppo import minibatches
 from bench.trial import TrialSpec, build_method
+from bench.updates import minibatches
 
 MANIPULATION = [("metaworld", "pick-place-v3"), ("robosuite", "Lift")]
 

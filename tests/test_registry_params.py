@@ -5,19 +5,18 @@ from __future__ import annotations
 
 import io
 import math
-from dataclasses import fields
 
 import numpy as np
 import pytest
 import torch
 
-from bench.config import BUDGETS, Budget, get_budget, stable_hash
+from bench import check
+from bench.config import get_budget
 from bench.errors import UserError
-from bench.overrides import config_hash, policy_settings
-from bench.pretrain import FAMILIES
+from bench.overrides import config_hash
 from bench.registry import METHODS, SUITES
-from bench.suite import EnvSpec, Suite
-from bench.trial import TIMING_COLUMNS, TrialSpec, build_method, run_trial
+from bench.spec import TIMING_COLUMNS
+from bench.trial import TrialSpec, build_method, run_trial
 
 METHOD_NAMES = METHODS.names()
 SUITE_NAMES = SUITES.names()
@@ -148,18 +147,7 @@ def test_checkpoint_roundtrip(method, task):
 
 @pytest.mark.parametrize("method", METHOD_NAMES)
 def test_method_declares_contract(method):
-    cls = METHODS.get(method)
-    assert cls.name == method
-    assert cls.policy_family in FAMILIES
-    cfg = cls.Config()
-    names = {f.name for f in fields(cfg)}
-    assert cls.n_envs(cfg) >= 1
-    for key, preset in cls.presets.items():
-        unknown = set(preset) - names
-        assert not unknown, f"preset {key!r} sets unknown fields {unknown}"
-    stable_hash(cfg)  # JSON-able
-    missing = set(cls.rollout_fields) - names
-    assert not missing, f"declared rollout fields {missing} are not config fields"
+    check.method_contract(method)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -168,38 +156,7 @@ def test_method_declares_contract(method):
 
 @pytest.mark.parametrize("suite_name", SUITE_NAMES)
 def test_suite_spec_consistent(suite_name):
-    cls = SUITES.get(suite_name)
-    suite = cls()
-    assert isinstance(suite, Suite) and cls.name == suite_name
-    tasks = tuple(suite.tasks)
-    assert tasks and len(set(tasks)) == len(tasks)
-    assert suite.default_tasks and set(suite.default_tasks) <= set(tasks)
-    assert isinstance(suite.preset_family, str) and suite.preset_family
-    assert isinstance(suite.eval_rule, str) and suite.eval_rule, "every suite states its evaluation protocol"
-    for task in tasks:
-        spec = suite.spec(task)
-        assert isinstance(spec, EnvSpec) and spec.task == task
-        assert spec.obs_dim >= 1 and spec.act_dim >= 1 and spec.max_episode_steps >= 1
-        assert 1 <= spec.act_steps <= spec.horizon_steps
-        assert spec.score in ("success", "return")
-        if spec.score == "return":
-            assert spec.return_expert > spec.return_random
-        assert (spec.obs_low is None) == (spec.obs_high is None)
-        if spec.obs_low is not None:
-            assert len(spec.obs_low) == len(spec.obs_high) == spec.obs_dim
-            assert all(lo < hi for lo, hi in zip(spec.obs_low, spec.obs_high))
-        policy_settings(suite, task, {})  # the suite's policy overrides are valid settings
-        stable_hash(suite.demo_provenance(task))  # JSON-able: part of the demo cache key
-        ref = np.array([spec.return_random, spec.return_expert])
-        norm = suite.normalized_score(task, ref, np.array([False, True]))
-        assert norm.shape == (2,) and np.all(np.isfinite(norm))
-        if type(suite).normalized_score is Suite.normalized_score:
-            np.testing.assert_allclose(norm, [0.0, 100.0])
-    for name, budget in BUDGETS.items():
-        b = suite.budget(budget)
-        assert isinstance(b, Budget) and b.name == name
-        assert 0 < b.eval_every <= b.env_steps
-        assert b.eval_episodes >= 1 and b.demo_episodes >= 1 and b.seeds >= 1 and b.pretrain_steps >= 0
+    check.suite_spec(suite_name)
 
 
 @pytest.mark.parametrize("suite_name", SUITE_NAMES)
@@ -234,23 +191,7 @@ def test_suite_env_contract(suite_name):
     """Identical state ids give bitwise-identical starts, across env instances and seeds (every task of
     the toy suite; the first default task of the others, whose envs take ~1 s each to build)."""
     suite = SUITES.get(suite_name)()
-    for task in suite.tasks if suite_name == "toy" else suite.default_tasks[:1]:
-        spec = suite.spec(task)
-        env, other = suite.make_env(task, 4, seed=0), suite.make_env(task, 1, seed=99)
-        try:
-            obs = env.reset(np.array([5, 5, 9, 9]))
-            assert obs.shape == (4, spec.obs_dim)
-            assert np.array_equal(obs[0], obs[1]) and np.array_equal(obs[2], obs[3])
-            assert not np.array_equal(obs[0], obs[2])
-            assert np.array_equal(other.reset(np.array([5]))[0], obs[0])
-            res = env.step_chunk(np.zeros((4, spec.act_steps, spec.act_dim)))
-            assert res.obs.shape == res.final_obs.shape == (4, spec.obs_dim)
-            for a in (res.reward, res.terminated, res.truncated, res.success, res.steps):
-                assert a.shape == (4,)
-            assert np.all((res.steps >= 1) & (res.steps <= spec.act_steps))
-            assert not np.any(res.terminated & res.truncated)
-        finally:
-            env.close(), other.close()
+    check.suite_env_contract(suite_name, list(suite.tasks) if suite_name == "toy" else None)
 
 
 def test_public_api_names_resolve():

@@ -16,11 +16,12 @@ import pytest
 import torch
 
 from bench import results as res
+from bench.cli import main as cli_main
 from bench.config import get_budget
 from bench.curves import CURVE_COLUMNS, CURVES_FILE, load_curves, run_name
 from bench.registry import METHODS, SUITES
 from bench.scheduler import build_grid, run_sweep
-from bench.trial import VOLATILE_COLUMNS
+from bench.spec import VOLATILE_COLUMNS
 
 REPO = Path(__file__).resolve().parent.parent
 BENCH = [sys.executable, "-m", "bench.cli"]
@@ -366,3 +367,13 @@ def test_signal_stops_the_sweep_and_the_rerun_completes_it(sig, code, reference,
                            text=True, timeout=300, cwd=REPO)
     assert rerun.returncode == 0, rerun.stderr
     pd.testing.assert_frame_equal(_table(results), reference)
+
+
+def test_check_passes_a_sound_method_and_suite_and_names_what_a_faulty_method_breaks(faulty_plugins, capsys):
+    assert cli_main(["check", "--suite", "toy"]) == 0
+    assert cli_main(["check", "--method", "gaussian_ppo"]) == 0
+    assert "5 of 5 checks passed" in capsys.readouterr().out
+    assert cli_main(["check", "--method", "nan_ppo"]) == 1  # its losses turn NaN on the second iteration
+    out = capsys.readouterr().out
+    assert "FAILED  smoke trial on toy/" in out and "non-finite" in out.lower()
+    assert cli_main(["check", "--method", "no_such_method"]) == 2

@@ -13,8 +13,8 @@ import pytest
 from bench import results as res
 from bench.analysis import analyze, final_rows
 from bench.cli import main
-from bench.perf_report import synthetic_results
 from bench.report import generate
+from bench.report_timing import synthetic_results
 
 FIGURES = ["aggregates", "profiles", "improvement", "efficiency_env_steps", "efficiency_wall_s", "efficiency_nfe",
            "task_curves"]

@@ -16,7 +16,8 @@ from bench.cli import main
 from bench.config import get_budget
 from bench.registry import METHODS, SUITES, register_method
 from bench.results import RESULTS_FILE
-from bench.trial import TIMING_COLUMNS, VOLATILE_COLUMNS, TrialSpec, config_hash
+from bench.spec import TIMING_COLUMNS, VOLATILE_COLUMNS
+from bench.trial import TrialSpec, config_hash
 
 REQUIRED = ["suite", "task", "method", "seed", "budget", "config_hash", "env_steps", "wall_s", "return_mean",
             "success_rate", "normalized_score", "status"]

@@ -1,1 +1,1 @@
-"""An example outside package for diffrl-bench (docs/plugins.md)."""
+"""An example outside package for diffrl-bench (docs/guide/plugins.md)."""

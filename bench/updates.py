@@ -72,23 +72,23 @@ def minibatches(n: int, size: int, epochs: int, generator: torch.Generator, drop
 
 
 def chain_step_loss(policy, sc, obs, x, x_next, j, old_logp, adv, clip, timesteps=None,
-                    ref_net=None, beta: float = 0.0, kl_to: str = "reference"):
-    """PPO clip on B stored denoising transitions x -> x_next at sampler steps j (B,), plus beta x a KL
+                    ref_net=None, kl_coef: float = 0.0, kl_to: str = "reference"):
+    """PPO clip on B stored denoising transitions x -> x_next at sampler steps j (B,), plus kl_coef x a KL
     penalty: kl_to="reference": closed-form KL to a reference denoiser with the same std,
     mean((mu - mu_ref)^2 / (2 std^2)) (Flow-GRPO); kl_to="old": 0.5 mean((logp - logp_old)^2) to the
     rollout policy (MixGRPO's script). -> (loss, {"pg_loss", "approx_kl", "clipfrac", "kl_ref"})."""
     new_logp, mean, std = policy.step_logprob(obs, x, x_next, j, sc, timesteps=timesteps)
     pg, kl, clipfrac = clipped_policy_loss(new_logp, old_logp, adv, clip)
     loss, kl_ref = pg, torch.zeros(())
-    if beta > 0 and kl_to == "old":
+    if kl_coef > 0 and kl_to == "old":
         kl_ref = 0.5 * ((new_logp - old_logp) ** 2).mean()
-        loss = loss + beta * kl_ref
-    elif beta > 0:
+        loss = loss + kl_coef * kl_ref
+    elif kl_coef > 0:
         ts = policy.timesteps(sc) if timesteps is None else timesteps
         with torch.no_grad():
             ref_mean, _ = policy.step_dist(x, ts[j], ts[j + 1], obs, sc, True, ref_net)
         kl_ref = ((mean - ref_mean) ** 2 / (2 * std**2)).mean()
-        loss = loss + beta * kl_ref
+        loss = loss + kl_coef * kl_ref
     return loss, {"pg_loss": pg.item(), "approx_kl": kl.item(), "clipfrac": clipfrac.item(), "kl_ref": kl_ref.item()}
 
 

@@ -1,0 +1,82 @@
+"""The README and docs/: numbers that are generated from the committed results, links that resolve, the
+metrics glossary, and the house rules (a short README without dates or commit hashes, no in-house words)."""
+
+import importlib.util
+import re
+from pathlib import Path
+
+import pandas as pd
+
+ROOT = Path(__file__).parents[1]
+_spec = importlib.util.spec_from_file_location("leaderboard_tables", ROOT / "scripts/leaderboard_tables.py")
+leaderboard_tables = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(leaderboard_tables)
+
+DOCS = sorted(p for p in (ROOT / "docs").rglob("*.md") if "example-plugin" not in p.parts)
+BASE_COLUMNS = {"suite", "task", "method", "seed", "budget", "trial_id", "config_hash"}
+
+
+def _generated_block(text: str) -> str:
+    m = re.search(r"<!-- generated: [^>]*-->\n(.*?)\n<!-- end generated -->", text, re.S)
+    assert m, "no generated block"
+    return m.group(1)
+
+
+def test_reference_sweeps_doc_is_generated_from_the_committed_results():
+    want = leaderboard_tables.references_doc(ROOT / "results")
+    assert (ROOT / "docs/results/reference-sweeps.md").read_text() == want
+
+
+def test_leaderboard_doc_tables_are_generated_from_the_committed_leaderboard():
+    text = (ROOT / "docs/results/leaderboard.md").read_text()
+    c = leaderboard_tables.cells(leaderboard_tables.load(ROOT / "results/leaderboard"))
+    want = "\n\n".join(leaderboard_tables.table(c, g.split(",")) for g in ["metaworld,robosuite", "gym"])
+    assert _generated_block(text) == want
+
+
+def test_leaderboard_doc_headline_is_the_reports_headline():
+    doc = (ROOT / "docs/results/leaderboard.md").read_text().splitlines()
+    report = (ROOT / "reports/leaderboard/leaderboard.md").read_text()
+    start = doc.index(next(line for line in doc if line.startswith("| method | eval sampler | all suites")))
+    rows = []
+    for line in doc[start:]:
+        if not line.startswith("|"):
+            break
+        rows.append(line)
+    assert len(rows) >= 12 and "\n".join(rows) in report
+
+
+def test_every_logged_metric_has_a_glossary_line():
+    curves = pd.read_parquet(ROOT / "results/reference-toy-quick/curves.parquet")
+    glossary = (ROOT / "docs/reference/metrics.md").read_text()
+    logged = {c for c in curves.columns if c not in BASE_COLUMNS and curves[c].notna().any()}
+    assert logged and not [c for c in sorted(logged) if f"| `{c}` |" not in glossary]
+
+
+def test_readme_is_a_short_guide_without_dates_or_commit_hashes():
+    text = (ROOT / "README.md").read_text()
+    assert len(text.splitlines()) <= 300
+    assert not re.search(r"\b20\d\d-\d\d-\d\d\b", text)
+    assert not re.search(r"\b(commit|at) [0-9a-f]{7}\b", text)
+
+
+def test_no_in_house_words_in_the_product():
+    words = re.compile(r"main job|the card|card's|\blent\b", re.I)
+    paths = [ROOT / "README.md", *DOCS, *(ROOT / "bench").rglob("*.py"), *(ROOT / "methods").glob("*.py"),
+             *(ROOT / "suites").glob("*.py"), *(ROOT / "scripts").glob("*")]
+    hits = [f"{p.relative_to(ROOT)}:{i}" for p in paths if p.is_file()
+            for i, line in enumerate(p.read_text(errors="replace").splitlines(), 1) if words.search(line)]
+    assert not hits
+
+
+def test_paths_named_in_the_readme_and_docs_exist():
+    pat = re.compile(r"`((?:docs|bench|methods|suites|scripts|tests|results|reports)/[A-Za-z0-9_./-]+)`")
+    missing = []
+    for p in [ROOT / "README.md", *DOCS]:
+        for path in pat.findall(p.read_text()):
+            path = path.rstrip(".")
+            if "*" in path or "<" in path or path.startswith(("results/results", "reports/leaderboard.")):
+                continue  # a sweep's own outputs, not committed
+            if not (ROOT / path).exists():
+                missing.append(f"{p.relative_to(ROOT)}: {path}")
+    assert not missing
