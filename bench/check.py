@@ -109,6 +109,22 @@ def method_deterministic(name: str, task: str, first: dict | None = None) -> Non
             "never from global RNGs or the clock")
 
 
+def same_state(a, b, path: str = "state") -> None:
+    """Two state_dict() trees are equal: tensors bit for bit, containers key by key, the rest by ==."""
+    if isinstance(a, torch.Tensor):
+        require(isinstance(b, torch.Tensor) and torch.equal(a, b), f"{path} differs after a reload")
+    elif isinstance(a, dict):
+        require(isinstance(b, dict) and set(a) == set(b), f"{path} has other keys after a reload")
+        for k in a:
+            same_state(a[k], b[k], f"{path}.{k}")
+    elif isinstance(a, (list, tuple)):
+        require(type(a) is type(b) and len(a) == len(b), f"{path} differs after a reload")
+        for i, (x, y) in enumerate(zip(a, b)):
+            same_state(x, y, f"{path}[{i}]")
+    else:
+        require(a == b, f"{path} differs after a reload")
+
+
 def method_checkpoint_roundtrip(name: str, task: str) -> None:
     """state_dict() after an iteration (every trainable parameter perturbed as well) loads into a fresh
     instance that then acts identically; every attribute is checkpointed or declared `transient`."""
@@ -118,6 +134,9 @@ def method_checkpoint_roundtrip(name: str, task: str) -> None:
     trained, ctx_a = build_method(spec)
     fresh, ctx_b = build_method(spec)
     try:
+        require(trained.sampler_label() == trained.eval_sampler,
+                f"eval_sampler is {trained.eval_sampler!r} but the evaluation runs {trained.sampler_label()!r}: "
+                "set eval_sampler to match eval_sampler_config()")
         trained.train_iteration()
         saved = trained.state_dict()
         left = [k for k, v in vars(trained).items()
@@ -145,6 +164,7 @@ def method_checkpoint_roundtrip(name: str, task: str) -> None:
         for deterministic in (True, False):
             require(torch.equal(act(trained, ctx_a, deterministic), act(fresh, ctx_b, deterministic)),
                     "a reloaded checkpoint acts differently: some state is missing from state_dict()")
+        same_state(trained.state_dict(), fresh.state_dict())
     finally:
         ctx_a.env.close(), ctx_b.env.close()
 

@@ -33,9 +33,9 @@ from bench.suite import ChunkVecEnv, EnvSpec
 EVAL_SAMPLER = SamplerConfig("ddpm")
 
 
-@dataclass
+@dataclass(kw_only=True)
 class TrialContext:
-    """What the harness hands a method."""
+    """What the harness hands a method (built by keyword, once, by the trial)."""
 
     suite: Any
     task: str
@@ -158,6 +158,13 @@ class Method(ABC):
         """What `act` evaluates with (and what an exported policy keeps): the diffusion sampler, plus
         any frozen network that runs the first denoising steps."""
         return EvalParts(self.eval_sampler_config() if self.policy_family == "diffusion" else None)
+
+    def sampler_label(self) -> str:
+        """The evaluation sampler's label as the evaluation config says it: the diffusion sampler's kind,
+        `gaussian-mean`, `flow-ode`. `eval_sampler` (what rows and `bench list` record) must equal it
+        (`bench check` and the registry tests check so)."""
+        family = {"gaussian": "gaussian-mean", "flow": "flow-ode"}
+        return family.get(self.policy_family) or self.eval_sampler_config().kind
 
     def eval_sampler_config(self) -> SamplerConfig:
         """The diffusion sampler `act` evaluates with (named by `eval_sampler`); methods that fine-tune

@@ -90,12 +90,12 @@ def _build(spec: TrialSpec):
     counters = Counters()
     env = suite.make_env(spec.task, method_cls.n_envs(cfg), derive_seed(spec.suite, spec.task, spec.seed, "env"))
     env = wrap_env(env, env_spec)
-    ctx = TrialContext(suite, spec.task, policy_spec, budget, spec.seed, env, normalizer, policy, gen, counters,
-                       derive_seed(spec.suite, spec.task, spec.seed, "groups"), not from_scratch,
-                       env_seed=derive_seed(spec.suite, spec.task, spec.seed, "env"))
-    ctx.env_spec = env_spec
-    ctx.pretrain_seed = derive_seed(spec.suite, spec.task, spec.seed, "pretrain")
-    ctx.pretrain_holdout = settings.pretrain.holdout
+    ctx = TrialContext(suite=suite, task=spec.task, policy_spec=policy_spec, budget=budget, seed=spec.seed, env=env,
+                       normalizer=normalizer, policy=policy, generator=gen, counters=counters,
+                       group_state_seed=derive_seed(spec.suite, spec.task, spec.seed, "groups"),
+                       pretrained=not from_scratch, env_seed=derive_seed(spec.suite, spec.task, spec.seed, "env"),
+                       env_spec=env_spec, pretrain_seed=derive_seed(spec.suite, spec.task, spec.seed, "pretrain"),
+                       pretrain_holdout=settings.pretrain.holdout)
     policy.to_device(device)  # before the method copies it (frozen copies land on the device too)
     method = method_cls(cfg, ctx)
     move_nets(method, device)  # critics and anything else the method built

@@ -3,10 +3,8 @@ method is smoke-tested on every toy task, a newly registered suite gets the spec
 
 from __future__ import annotations
 
-import io
 import math
 
-import numpy as np
 import pytest
 import torch
 
@@ -92,57 +90,10 @@ def test_trial_deterministic(method, task, tmp_path, monkeypatch):
     assert first["meta"] == second["meta"]
 
 
-def _assert_same_state(a, b, path="state"):
-    if isinstance(a, torch.Tensor):
-        assert isinstance(b, torch.Tensor) and torch.equal(a, b), path
-    elif isinstance(a, dict):
-        assert isinstance(b, dict) and set(a) == set(b), path
-        for k in a:
-            _assert_same_state(a[k], b[k], f"{path}.{k}")
-    elif isinstance(a, (list, tuple)):
-        assert type(a) is type(b) and len(a) == len(b), path
-        for i, (x, y) in enumerate(zip(a, b)):
-            _assert_same_state(x, y, f"{path}[{i}]")
-    else:
-        assert a == b, path
-
-
 @pytest.mark.parametrize("task", TOY_TASKS)
 @pytest.mark.parametrize("method", METHOD_NAMES)
 def test_checkpoint_roundtrip(method, task):
-    spec = TrialSpec("toy", task, method, 0, "smoke")
-    trained, ctx_a = build_method(spec)
-    fresh, ctx_b = build_method(spec)
-    try:
-        trained.train_iteration()  # optimizer state, critics, schedules: whatever a method keeps
-        # One iteration may legitimately not move the policy (e.g. GRPO groups with zero variance),
-        # so also perturb every trainable parameter the method holds (frozen copies of the pretrained
-        # policy are rebuilt from the checkpoint); act() must then differ from a fresh copy.
-        gen = torch.Generator().manual_seed(7)
-        modules = [ctx_a.policy] + [v for v in vars(trained).values() if isinstance(v, torch.nn.Module)]
-        params = {id(p): p for m in modules for p in m.parameters() if p.requires_grad}
-        with torch.no_grad():
-            for p in params.values():
-                p.add_(0.05 * torch.randn(p.shape, generator=gen, dtype=p.dtype))
-        buf = io.BytesIO()
-        torch.save(trained.state_dict(), buf)
-        buf.seek(0)
-        raw = ctx_b.env.reset(np.arange(16) + 12345)
-        obs = ctx_b.normalizer.obs(torch.as_tensor(raw, dtype=torch.float32))
-
-        def act(method, ctx, deterministic):
-            ctx.generator.manual_seed(2024)
-            with torch.inference_mode():
-                return method.act(obs, deterministic).clone()
-
-        assert not torch.equal(act(trained, ctx_a, True), act(fresh, ctx_b, True)), \
-            "perturbing the method's modules left act() unchanged: the round trip would prove nothing"
-        fresh.load_state_dict(torch.load(buf, weights_only=False))
-        for deterministic in (True, False):
-            assert torch.equal(act(trained, ctx_a, deterministic), act(fresh, ctx_b, deterministic))
-        _assert_same_state(trained.state_dict(), fresh.state_dict())
-    finally:
-        ctx_a.env.close(), ctx_b.env.close()
+    check.method_checkpoint_roundtrip(method, task)
 
 
 @pytest.mark.parametrize("method", METHOD_NAMES)
@@ -204,7 +155,6 @@ def test_public_api_names_resolve():
 
 def test_collected_batches_are_ordinary_tensors_a_loss_can_be_built_on():
     """A plug-in's loss on batch.obs.flatten(0, 1) must train (inference tensors cannot be saved for backward)."""
-    import torch
 
     from bench.trial import TrialSpec, build_method
 
