@@ -80,3 +80,45 @@ def test_paths_named_in_the_readme_and_docs_exist():
             if not (ROOT / path).exists():
                 missing.append(f"{p.relative_to(ROOT)}: {path}")
     assert not missing
+
+
+def _blocks(text: str, lang: str) -> list[str]:
+    return re.findall(rf"```{lang}\n(.*?)```", text, re.S)
+
+
+def test_every_bench_command_in_the_readme_and_docs_parses():
+    import shlex
+
+    from bench.cli import _parser
+
+    seen = 0
+    for p in [ROOT / "README.md", *DOCS]:
+        for block in _blocks(p.read_text(), "bash"):
+            for line in block.splitlines():
+                words = shlex.split(line.split(" #")[0])
+                if words and words[0] in ("bench", ".venv/bin/bench"):
+                    _parser().parse_args(words[1:])  # a flag that does not exist exits here
+                    seen += 1
+    assert seen >= 15
+
+
+def test_python_snippets_are_excerpts_of_the_tested_example_or_use_the_public_api():
+    """The method snippets in the README and the plug-in guide are lines of the example plug-in that
+    tests/test_plugins.py installs and runs (a `...` body stands for the file's); others compile and
+    import only public names."""
+    import bench
+
+    def code(line: str) -> str:
+        return re.sub(r"\s+#.*$", "", line).strip().removesuffix(" ...").strip()
+
+    example = {code(line) for line in (ROOT / "docs/example-plugin/vpg_plugin/vpg.py").read_text().splitlines()}
+    for p in [ROOT / "README.md", ROOT / "docs/guide/plugins.md"]:
+        for block in _blocks(p.read_text(), "python"):
+            for line in block.splitlines():
+                if code(line) and not code(line).startswith("#"):
+                    assert code(line) in example, f"{p.name}: {code(line)!r} is not a line of the example plug-in"
+    for block in _blocks((ROOT / "docs/guide/evaluation.md").read_text(), "python"):
+        tree = compile(block, "snippet", "exec", flags=0x400)  # ast.PyCF_ONLY_AST
+        for node in tree.body:
+            if getattr(node, "module", None) == "bench":
+                assert all(a.name in bench.__all__ for a in node.names)
