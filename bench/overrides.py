@@ -5,16 +5,16 @@ the config hash that names the trial."""
 
 from __future__ import annotations
 
-from dataclasses import asdict, fields
-from typing import TYPE_CHECKING
+from dataclasses import asdict, dataclass, fields
+from typing import Any
 
 from bench.config import Budget, apply_overrides, customize_budget, get_budget, stable_hash
 from bench.errors import UserError
 from bench.pretrain import PolicySettings
 from bench.registry import METHODS, SUITES
-
-if TYPE_CHECKING:
-    from bench.spec import TrialSpec
+from bench.seeding import derive_seed
+from bench.spec import TrialSpec
+from bench.suite import EnvSpec, Suite, stacked_spec
 
 
 def split_overrides(overrides: dict[str, str], method: str) -> tuple[dict[str, str], dict[str, str]]:
@@ -62,7 +62,49 @@ def policy_settings(suite, task: str, policy_overrides: dict[str, str]) -> Polic
     return PolicySettings().with_overrides({**suite.policy_overrides(task), **policy_overrides})
 
 
-def trial_config(spec: TrialSpec):
+@dataclass(frozen=True)
+class TrialPlan:
+    """A trial's settings, resolved once from its spec: what the trial builds, what `--dry-run` estimates
+    and what the rows record."""
+
+    spec: TrialSpec
+    suite: Suite
+    method_cls: type
+    budget: Budget
+    cfg: Any  # the method's effective config
+    settings: PolicySettings  # the shared policy's settings (its cache key)
+    env_spec: EnvSpec  # the env's own spec with the trial's chunk settings
+    policy_spec: EnvSpec  # what the policy sees: env_spec with the observation history stacked
+    config_hash: str  # names the trial (with suite, task, method, seed, budget)
+
+    @property
+    def from_scratch(self) -> bool:
+        return getattr(self.cfg, "init", "pretrained") == "scratch"
+
+    @property
+    def pretrain_seed(self) -> int:
+        return derive_seed(self.spec.suite, self.spec.task, self.spec.seed, "pretrain")
+
+    def pretrain_args(self, device: str = "cpu") -> tuple:
+        """The arguments of `bench.pretrain.pretrain` (and `pretrained_entry`) for this trial's shared
+        pretrained policy: (suite, task, policy-facing spec, family, settings, steps, demos, seed, device)."""
+        return (self.suite, self.spec.task, self.policy_spec, self.method_cls.policy_family, self.settings,
+                self.budget.pretrain_steps, self.budget.demo_episodes, self.pretrain_seed, device)
+
+
+def _hash(method_cls, cfg, settings: PolicySettings, budget: Budget, env_spec: EnvSpec) -> str:
+    fields_ = asdict(cfg)
+    for new, old in method_cls.hash_aliases.items():
+        fields_[old] = fields_.pop(new)
+    for name, default in method_cls.later_defaults.items():
+        if fields_.get(name) == default:
+            del fields_[name]
+    return stable_hash({"method": fields_, "policy": settings.as_key(method_cls.policy_family),
+                        "budget": asdict(budget), "spec": asdict(env_spec)})
+
+
+def resolve_trial(spec: TrialSpec) -> TrialPlan:
+    """Resolve a spec into its TrialPlan: budget, method config, policy settings, specs and hash."""
     suite = SUITES.get(spec.suite)()
     method_cls = METHODS.get(spec.method)
     budget = resolve_budget(suite, spec.budget, dict(spec.overrides))
@@ -71,19 +113,19 @@ def trial_config(spec: TrialSpec):
     if getattr(cfg, "init", "pretrained") == "scratch":
         p_over = {**method_cls.scratch_policy, **p_over}
     settings = policy_settings(suite, spec.task, p_over)
-    return suite, method_cls, budget, cfg, settings
+    env_spec = settings.chunk.apply(suite.spec(spec.task))
+    return TrialPlan(spec, suite, method_cls, budget, cfg, settings, env_spec, stacked_spec(env_spec),
+                     _hash(method_cls, cfg, settings, budget, env_spec))
+
+
+def trial_config(spec: TrialSpec):
+    """-> (suite, method class, budget, config, policy settings) of `resolve_trial(spec)`."""
+    p = resolve_trial(spec)
+    return p.suite, p.method_cls, p.budget, p.cfg, p.settings
 
 
 def config_hash(spec: TrialSpec) -> str:
-    suite, method_cls, budget, cfg, settings = trial_config(spec)
-    fields_ = asdict(cfg)
-    for new, old in method_cls.hash_aliases.items():
-        fields_[old] = fields_.pop(new)
-    for name, default in method_cls.later_defaults.items():
-        if fields_.get(name) == default:
-            del fields_[name]
-    return stable_hash({"method": fields_, "policy": settings.as_key(method_cls.policy_family),
-                        "budget": asdict(budget), "spec": asdict(settings.chunk.apply(suite.spec(spec.task)))})
+    return resolve_trial(spec).config_hash
 
 
 def validate_spec(spec: TrialSpec) -> None:

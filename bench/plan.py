@@ -9,8 +9,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from bench.overrides import trial_config
-from bench.trial import TrialSpec, next_eval_after, pretrain_args
+from bench.overrides import resolve_trial
+from bench.trial import TrialSpec, next_eval_after
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -32,9 +32,9 @@ def schedule(env_steps: int, per_iteration: int, eval_every: int) -> tuple[int, 
 def trial_plan(spec: TrialSpec) -> dict[str, Any]:
     """One trial's plan. Group methods' iterations are a lower bound (episodes that end before the
     time limit leave more iterations)."""
-    suite, method_cls, budget, cfg, _ = trial_config(spec)
-    env_spec = suite.spec(spec.task)
-    per_iteration = method_cls.env_steps_per_iteration(cfg, env_spec)
+    p = resolve_trial(spec)
+    method_cls, budget = p.method_cls, p.budget
+    per_iteration = method_cls.env_steps_per_iteration(p.cfg, p.env_spec)  # the trial's chunk settings
     iterations, points = schedule(budget.env_steps, per_iteration, budget.eval_every)
     return {"suite": spec.suite, "task": spec.task, "method": spec.method, "seed": spec.seed,
             "budget": spec.budget, "iterations": iterations,
@@ -86,10 +86,11 @@ def pending_pretraining(grid: list[TrialSpec], costs: MeasuredCosts) -> list[dic
 
     out, seen = [], set()
     for spec in grid:
-        args = pretrain_args(spec)
-        suite, family = args[0], args[3]
-        if getattr(trial_config(spec)[3], "init", "pretrained") == "scratch":
+        p = resolve_trial(spec)
+        if p.from_scratch:
             continue
+        args = p.pretrain_args()
+        suite, family = args[0], args[3]
         key, path = pretrained_entry(*args)
         if key in seen or path.exists():
             continue

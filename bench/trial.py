@@ -22,13 +22,13 @@ from bench.evaluation import Evaluator
 from bench.export import EvalParts, policy_blob, save_blob
 from bench.memory import memory_limit
 from bench.method import EVAL_SAMPLER, TrialContext
-from bench.overrides import config_hash, trial_config
+from bench.overrides import config_hash, resolve_trial  # noqa: F401 (config_hash: re-exported)
 from bench.pretrain import build_policy, pretrain
 from bench.results import trial_id
 from bench.rollout import Counters
 from bench.seeding import derive_seed, seed_everything
 from bench.spec import TrialSpec
-from bench.suite import stacked_spec, state_from_tensors, wrap_env
+from bench.suite import state_from_tensors, wrap_env
 
 
 def versions() -> dict[str, str]:
@@ -61,23 +61,19 @@ def run_trial(spec: TrialSpec, git_rev: str = "") -> dict[str, Any]:
 
 
 def pretrain_args(spec: TrialSpec, device: str = "cpu") -> tuple:
-    """The arguments of `bench.pretrain.pretrain` (and `pretrained_entry`) for this trial's shared
-    pretrained policy: (suite, task, policy-facing spec, family, settings, steps, demos, seed, device)."""
-    suite, method_cls, budget, _, settings = trial_config(spec)
-    policy_spec = stacked_spec(settings.chunk.apply(suite.spec(spec.task)))
-    return (suite, spec.task, policy_spec, method_cls.policy_family, settings, budget.pretrain_steps,
-            budget.demo_episodes, derive_seed(spec.suite, spec.task, spec.seed, "pretrain"), device)
+    """`resolve_trial(spec).pretrain_args(device)`: the arguments of `bench.pretrain.pretrain`."""
+    return resolve_trial(spec).pretrain_args(device)
 
 
 def _build(spec: TrialSpec):
     torch.set_num_threads(spec.threads)
     device = resolve_device(spec.device)
-    suite, method_cls, budget, cfg, settings = trial_config(spec)
-    env_spec = settings.chunk.apply(suite.spec(spec.task))
-    policy_spec = stacked_spec(env_spec)  # what the policy sees
+    plan = resolve_trial(spec)  # resolved once: everything below reads it
+    suite, method_cls, budget, cfg, settings = plan.suite, plan.method_cls, plan.budget, plan.cfg, plan.settings
+    env_spec, policy_spec = plan.env_spec, plan.policy_spec
     gen = seed_everything(derive_seed(spec.suite, spec.task, spec.method, spec.seed, "torch"))
 
-    from_scratch = getattr(cfg, "init", "pretrained") == "scratch"
+    from_scratch = plan.from_scratch
     if from_scratch:
         policy = build_policy(method_cls.policy_family, settings, policy_spec)
         # raw observations, as a standard PPO: dividing gym's by the fixed obs box (10) kept PPO from
@@ -86,7 +82,7 @@ def _build(spec: TrialSpec):
         normalizer = Normalizer.from_bounds((-1.0,) * d, (1.0,) * d, policy_spec.act_dim)
         pre_info, pretrain_s = {"init": "scratch", "observations": "raw"}, 0.0
     else:
-        policy, normalizer, pre_info, pretrain_s = pretrain(*pretrain_args(spec, device))
+        policy, normalizer, pre_info, pretrain_s = pretrain(*plan.pretrain_args(device))
     counters = Counters()
     env = suite.make_env(spec.task, method_cls.n_envs(cfg), derive_seed(spec.suite, spec.task, spec.seed, "env"))
     env = wrap_env(env, env_spec)
@@ -94,12 +90,12 @@ def _build(spec: TrialSpec):
                        normalizer=normalizer, policy=policy, generator=gen, counters=counters,
                        group_state_seed=derive_seed(spec.suite, spec.task, spec.seed, "groups"),
                        pretrained=not from_scratch, env_seed=derive_seed(spec.suite, spec.task, spec.seed, "env"),
-                       env_spec=env_spec, pretrain_seed=derive_seed(spec.suite, spec.task, spec.seed, "pretrain"),
+                       env_spec=env_spec, pretrain_seed=plan.pretrain_seed,
                        pretrain_holdout=settings.pretrain.holdout)
     policy.to_device(device)  # before the method copies it (frozen copies land on the device too)
     method = method_cls(cfg, ctx)
     move_nets(method, device)  # critics and anything else the method built
-    return method, ctx, cfg, settings, pre_info, pretrain_s
+    return method, ctx, plan, pre_info, pretrain_s
 
 
 def build_method(spec: TrialSpec):
@@ -112,8 +108,8 @@ def build_method(spec: TrialSpec):
 
 
 def _run(spec: TrialSpec, t0: float):
-    chash = config_hash(spec)
-    method, ctx, cfg, settings, pre_info, pretrain_s = _build(spec)
+    method, ctx, plan, pre_info, pretrain_s = _build(spec)
+    chash, cfg, settings = plan.config_hash, plan.cfg, plan.settings
     suite, policy_spec, budget = ctx.suite, ctx.policy_spec, ctx.budget
     policy, normalizer, counters, env = ctx.policy, ctx.normalizer, ctx.counters, ctx.env
     evaluator = Evaluator(suite, spec.task, ctx.env_spec, budget.eval_episodes, spec.seed)
