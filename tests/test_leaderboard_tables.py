@@ -70,3 +70,22 @@ def test_counts_take_only_seeds_finished_on_every_task_of_the_suite():
     r = leaderboard_tables.complete(leaderboard_tables.runs(pd.DataFrame(rows)))
     assert sorted(zip(r["suite"], r["task"], r["seed"])) == [
         ("gym", "hopper", 1), ("metaworld", "push-v3", 0), ("metaworld", "reach-v3", 0)]
+
+
+def test_compare_results_tells_equal_tables_from_a_changed_score(tmp_path):
+    import shutil
+    import subprocess
+    import sys
+
+    root = Path(__file__).parents[1]
+    src = root / "results/reference-toy-quick"
+    copy = tmp_path / "copy"
+    shutil.copytree(src, copy)
+    script = [sys.executable, str(root / "scripts/compare_results.py"), str(src), str(copy)]
+    same = subprocess.run(script, capture_output=True, text=True, cwd=root)
+    assert same.returncode == 0 and same.stdout.startswith("equal:")
+    df = pd.read_parquet(copy / "results.parquet")
+    df.loc[df.index[-1], "normalized_score"] += 1e-9
+    df.to_parquet(copy / "results.parquet")
+    diff = subprocess.run(script, capture_output=True, text=True, cwd=root)
+    assert diff.returncode == 1 and diff.stdout.startswith("different:")
