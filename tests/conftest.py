@@ -22,3 +22,16 @@ def bench_cache(tmp_path_factory):
         os.environ.pop("DIFFRL_BENCH_CACHE", None)
     else:
         os.environ["DIFFRL_BENCH_CACHE"] = old
+
+
+# The inner loop: `pytest -m fast` (`bash scripts/test.sh -m fast`) runs these modules' tests that are not
+# marked slow, under 2 minutes on 2 cores: the numerics of every method's pieces, configs, statistics and the
+# docs. The whole suite (CI) runs everything.
+FAST_MODULES = {"test_advantage", "test_stats", "test_config", "test_imports", "test_docs", "test_reference_defaults",
+                "test_diffusion", "test_flow", "test_dlpo_ncdpo", "test_grpo_family", "test_leaderboard_tables"}
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        if item.module.__name__.rpartition(".")[2] in FAST_MODULES and not item.get_closest_marker("slow"):
+            item.add_marker(pytest.mark.fast)
