@@ -1,5 +1,6 @@
 #!/usr/bin/env bash
-# The committed leaderboard: every registered method x the three real suites x each suite's default tasks
+# The committed leaderboard: every registered method x every registered real suite (gym, metaworld, robosuite
+# and any plug-in suite) x each suite's default tasks
 # x 5 seeds at the quick budget, into results/leaderboard/, its report in reports/leaderboard/.
 # Days of compute on a 2-core machine, so it goes seed by seed (every method and suite gets seed 0 before
 # any gets seed 1) and is resumable: Ctrl-C stops it cleanly, rerunning continues where it stopped, and a
@@ -12,8 +13,10 @@ bash scripts/setup.sh
 export RAY_AUTH_MODE=disabled
 RESULTS=results/leaderboard
 status=0
+# every registered suite but the small ones for tests (preset family toy): the real simulators, plug-ins too
+SUITES=$(.venv/bin/python -c "from bench.registry import SUITES; print(' '.join(n for n in SUITES.names() if SUITES.get(n).preset_family != 'toy'))")
 for seeds in 1 2 3 4 5; do
-  for suite in metaworld robosuite gym; do
+  for suite in $SUITES; do
     rc=0
     .venv/bin/bench run --suite "$suite" --methods all --seeds "$seeds" --budget quick --results "$RESULTS" "$@" || rc=$?
     if [ "$rc" -ge 128 ]; then exit "$rc"; fi  # stopped by a signal: rerun to resume

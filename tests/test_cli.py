@@ -329,7 +329,7 @@ def test_eta_counts_pretraining_still_to_build_and_learns_from_finished_work(tmp
     assert Progress(2, t0=time.time() - 10.0, finished=["a"]).eta() == pytest.approx(10.0, rel=0.05)
 
 
-@pytest.mark.parametrize("suite_name", ["gym", "metaworld", "robosuite"])
+@pytest.mark.parametrize("suite_name", [n for n in SUITES.names() if SUITES.get(n).requires])
 def test_a_missing_simulator_names_its_extra_and_every_extra_exists(suite_name, capfd, tmp_path, monkeypatch):
     import tomllib
 

@@ -122,3 +122,16 @@ def test_python_snippets_are_excerpts_of_the_tested_example_or_use_the_public_ap
         for node in tree.body:
             if getattr(node, "module", None) == "bench":
                 assert all(a.name in bench.__all__ for a in node.names)
+
+
+def test_toml_snippets_are_entries_of_the_example_packages():
+    import tomllib
+
+    packages = [tomllib.loads((ROOT / f"docs/{d}/pyproject.toml").read_text())
+                for d in ("example-plugin", "example-suite-plugin")]
+    blocks = [b for p in [ROOT / "README.md", *DOCS] for b in _blocks(p.read_text(), "toml")]
+    assert blocks
+    for block in blocks:
+        snippet = tomllib.loads(block)
+        for group, entries in snippet["project"]["entry-points"].items():
+            assert any(pkg["project"]["entry-points"].get(group, {}).items() >= entries.items() for pkg in packages)
