@@ -183,8 +183,8 @@ REFERENCES = {
                                   "--set budget.env_steps=40000 --set budget.eval_every=8000",
     "reference-metaworld-quick": "bench run --suite metaworld --methods grpo,dppo (the README's first command), "
                                  "plus --tasks pick-place-v3 --methods dlpo --seeds 1",
-    "reference-fpo-quick": "bench run --methods fpo on --suite metaworld --tasks pick-place-v3 --seeds 2 and "
-                           "--suite gym --tasks hopper --seeds 1 (FPO's default loss: the eps error on grid times)",
+    "reference-fpo-quick": "bench run --suite metaworld --tasks pick-place-v3 --methods fpo --seeds 2 (FPO's default "
+                           "loss: the eps error on grid times)",
     "reference-fpo-velocity-quick": "the same with --set fpo.cfm_target=velocity --set fpo.t_sampler=uniform (the "
                                     "velocity error with t ~ U[0, 1), FPO's loss before the third fidelity review)",
 }

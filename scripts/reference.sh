@@ -13,8 +13,6 @@ run reference-metaworld-quick --suite metaworld --methods grpo,dppo            #
 run reference-metaworld-quick --suite metaworld --tasks pick-place-v3 --methods dlpo --seeds 1
 # FPO's loss: the playground's eps-error on grid times (the default) against the plain velocity error with
 # t ~ U[0, 1) (the harness's loss before the third fidelity review), on one shared flow checkpoint per seed
-FPO_OLD=(--set fpo.cfm_target=velocity --set fpo.t_sampler=uniform)
 run reference-fpo-quick --suite metaworld --tasks pick-place-v3 --methods fpo --seeds 2
-run reference-fpo-quick --suite gym --tasks hopper --methods fpo --seeds 1
-run reference-fpo-velocity-quick --suite metaworld --tasks pick-place-v3 --methods fpo --seeds 2 "${FPO_OLD[@]}"
-run reference-fpo-velocity-quick --suite gym --tasks hopper --methods fpo --seeds 1 "${FPO_OLD[@]}"
+run reference-fpo-velocity-quick --suite metaworld --tasks pick-place-v3 --methods fpo --seeds 2 \
+    --set fpo.cfm_target=velocity --set fpo.t_sampler=uniform
