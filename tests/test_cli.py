@@ -296,6 +296,7 @@ def test_build_progress_is_printed_and_the_plan_counts_pretraining_to_build(capf
     """A sweep names each cache entry it builds (demos, pretraining); the plan lists the pretrained
     policies not yet cached, with the build seconds measured by earlier trials, in its wall time."""
     monkeypatch.setenv("DIFFRL_BENCH_CACHE", str(tmp_path / "cache"))
+    monkeypatch.setattr("bench.plan.REPO", tmp_path)  # no committed reference sweeps: nothing measured yet
     base = ["run", "--suite", "toy", "--tasks", "bandit", "--methods", "dppo", "--budget", "smoke",
             "--results", tmp_path / "r", "--scheduler", "serial"]
     rc, out, _ = cli(capfd, *base, "--seeds", "1", "--dry-run", "--json")
