@@ -181,8 +181,9 @@ REFERENCES = {
     "reference-toy-quick": "bench run --suite toy --methods all --seeds 3",
     "reference-gym-hopper-quick": "bench run --suite gym --tasks hopper --methods dppo,gaussian_ppo,ncdpo --seeds 1 "
                                   "--set budget.env_steps=40000 --set budget.eval_every=8000",
-    "reference-metaworld-quick": "bench run --suite metaworld --methods grpo,dppo (the README's first command), "
-                                 "plus --tasks pick-place-v3 --methods dlpo --seeds 1",
+    "reference-metaworld-quick": "bench run --suite metaworld --methods grpo,dppo (the README's first command); "
+                                 "scripts/reference.sh adds --tasks pick-place-v3 --methods dlpo --seeds 1 where "
+                                 "that trial has run",
     "reference-fpo-quick": "bench run --suite metaworld --tasks pick-place-v3 --methods fpo --seeds 2 (FPO's default "
                            "loss: the eps error on grid times)",
     "reference-fpo-velocity-quick": "the same with --set fpo.cfm_target=velocity --set fpo.t_sampler=uniform (the "
