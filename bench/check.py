@@ -59,7 +59,8 @@ def method_contract(name: str) -> None:
                          "rollout_fields without them")
 
 
-def _untimed(records: list[dict]) -> list[dict]:
+def untimed(records: list[dict]) -> list[dict]:
+    """A trial's records without the columns that differ between identical runs."""
     return [{k: v for k, v in r.items() if k not in TIMING_COLUMNS} for r in records]
 
 
@@ -102,9 +103,12 @@ def method_deterministic(name: str, task: str, first: dict | None = None) -> Non
         try:
             second = run_trial(spec)
         finally:
-            os.environ.pop("DIFFRL_BENCH_CACHE") if old is None else os.environ.update(DIFFRL_BENCH_CACHE=old)
+            if old is None:
+                del os.environ["DIFFRL_BENCH_CACHE"]
+            else:
+                os.environ["DIFFRL_BENCH_CACHE"] = old
     require(second["status"] == "ok", "the second run failed")
-    require(_untimed(first["records"]) == _untimed(second["records"]),
+    require(untimed(first["records"]) == untimed(second["records"]),
             "two runs of one spec differ: draw every random number from ctx.generator (or seeded generators), "
             "never from global RNGs or the clock")
 

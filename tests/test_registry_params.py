@@ -13,7 +13,6 @@ from bench.config import get_budget
 from bench.errors import UserError
 from bench.overrides import config_hash
 from bench.registry import METHODS, SUITES
-from bench.spec import TIMING_COLUMNS
 from bench.trial import TrialSpec, build_method, run_trial
 
 METHOD_NAMES = METHODS.names()
@@ -31,10 +30,6 @@ def _smoke(method: str, task: str) -> dict:
     if (method, task) not in _smoke_runs:
         _smoke_runs[method, task] = run_trial(TrialSpec("toy", task, method, 0, "smoke"))
     return _smoke_runs[method, task]
-
-
-def _without_timing(records: list[dict]) -> list[dict]:
-    return [{k: v for k, v in r.items() if k not in TIMING_COLUMNS} for r in records]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -86,7 +81,7 @@ def test_trial_deterministic(method, task, tmp_path, monkeypatch):
     assert first["status"] == "ok", first["error"]
     assert any((tmp_path / "policies").rglob("*.pt")), "the fresh run should have written a checkpoint"
     assert second["status"] == "ok", second["error"]
-    assert _without_timing(first["records"]) == _without_timing(second["records"])
+    assert check.untimed(first["records"]) == check.untimed(second["records"])
     assert first["meta"] == second["meta"]
 
 
