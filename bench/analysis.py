@@ -53,6 +53,44 @@ class Group:
         return f"{self.suite} / {self.budget}"
 
 
+Interval = tuple[float, float, float]  # (estimate, low, high) at stats.LEVEL
+
+
+@dataclass
+class GroupResult:
+    """Everything the report shows for one Group; every interval is an Interval.
+
+    aggregates: {method: {"iqm" | "mean" | "median" | "optimality_gap": Interval}} of the final scores;
+    pretrained, improvement: {method: {"iqm": Interval}} of the step-0 scores and of final - step 0;
+    poi: {(method, versus): Interval} of P(method > versus); taus (K,) and profiles {method: (point, low,
+    high), each (K,)}: the performance profiles; efficiency: {(axis, method): (grid (G,), point, low, high)}
+    IQM curves on each of AXES; per_task: one row per (task, method) with score, start and improvement and
+    their intervals, compute and samplers; task_curves: {(task, method): (grid, point, low, high, runs)};
+    ranks: {method: rank as printed}; compute: {method: mean env steps, optimizer steps, NFE, wall seconds
+    per ranked run, and "eval_sampler"}."""
+
+    group: Group
+    aggregates: dict[str, dict[str, Interval]]
+    pretrained: dict[str, dict[str, Interval]]
+    improvement: dict[str, dict[str, Interval]]
+    poi: dict[tuple[str, str], Interval]
+    taus: np.ndarray
+    profiles: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]]
+    efficiency: dict[tuple[str, str], tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]
+    per_task: pd.DataFrame
+    task_curves: dict[tuple[str, str], tuple]
+    ranks: dict[str, str]
+    compute: dict[str, dict]
+
+
+@dataclass
+class Analysis:
+    """`analyze`'s result: the groups (the all-suites group first) and the superseded trials."""
+
+    groups: list[GroupResult]
+    superseded: pd.DataFrame
+
+
 def final_rows(df: pd.DataFrame) -> tuple[pd.DataFrame, pd.DataFrame]:
     """-> (one row per ok trial with its last evaluation, superseded trials)."""
     ok = df[(df["status"] == "ok") & (df["eval_index"] >= 0)]
@@ -165,7 +203,7 @@ def merge_samplers(joined: Iterable[str]) -> str:
     return ", ".join(sorted({s for j in joined for s in j.split(", ") if s != "?"})) or "?"
 
 
-def analyze(df: pd.DataFrame, reps: int, seed: int) -> dict:
+def analyze(df: pd.DataFrame, reps: int, seed: int) -> Analysis:
     """Everything the report shows, as plain tables and arrays."""
     df = with_overall(df)
     final, superseded = final_rows(df)
@@ -173,7 +211,7 @@ def analyze(df: pd.DataFrame, reps: int, seed: int) -> dict:
     curves = run_curves(df, final)
     tid = {(r.suite, r.budget, r.task, r.method, int(r.seed)): r.trial_id
            for r in final[["suite", "budget", "task", "method", "seed", "trial_id"]].itertuples(index=False)}
-    out = {"groups": [], "superseded": superseded}
+    out = Analysis([], superseded)
     firsts = df[(df["status"] == "ok") & (df["eval_index"] == 0)]
     start_scores = dict(zip(firsts["trial_id"], firsts["normalized_score"].astype(np.float64)))
     for grp in groups:
@@ -226,7 +264,7 @@ def analyze(df: pd.DataFrame, reps: int, seed: int) -> dict:
                               "poi": poi, "taus": taus, "profiles": prof,
                               "efficiency": eff, "per_task": per_task, "task_curves": task_curves,
                               "ranks": _ranks(agg, grp.seeds), "compute": compute})
-    out["groups"].sort(key=lambda r: (r["group"].suite != ALL_SUITES, r["group"].suite, r["group"].budget))
+    out["groups"].sort(key=lambda r: (r.group.suite != ALL_SUITES, r.group.suite, r.group.budget))
     return out
 
 
@@ -251,7 +289,7 @@ def _ranks(agg: dict, seeds: dict[str, list[int]]) -> dict[str, str]:
     return {m: out.get(m, UNRANKED) for m in sorted(agg)}
 
 
-def long_rows(result: dict) -> list[dict]:
+def long_rows(result: Analysis) -> list[dict]:
     """Every number with its interval, one row each (the aggregates.csv / aggregates.json rows)."""
     rows = []
 
@@ -260,33 +298,33 @@ def long_rows(result: dict) -> list[dict]:
                      "task": task, "metric": metric, "x": x, "estimate": float(est), "ci_low": float(lo),
                      "ci_high": float(hi), "n_runs": n_runs, "n_tasks": n_tasks})
 
-    for r in result["groups"]:
-        g = r["group"]
-        for m, metrics in r["aggregates"].items():
+    for r in result.groups:
+        g = r.group
+        for m, metrics in r.aggregates.items():
             for name, (p, lo, hi) in metrics.items():
                 add(g, "aggregate", name, p, lo, hi, m, n_runs=len(g.seeds[m]), n_tasks=len(g.tasks))
             for section in ("pretrained", "improvement"):
                 p, lo, hi = r[section][m]["iqm"]
                 add(g, f"aggregate_{section}", "iqm", p, lo, hi, m, n_runs=len(g.seeds[m]), n_tasks=len(g.tasks))
-        for (a, b), (p, lo, hi) in sorted(r["poi"].items()):
+        for (a, b), (p, lo, hi) in sorted(r.poi.items()):
             add(g, "probability_of_improvement", "P(method > versus)", p, lo, hi, a, b,
                 n_runs=len(g.seeds[a]), n_tasks=len(g.tasks))
-        for m, (p, lo, hi) in r["profiles"].items():
-            for k, tau in enumerate(r["taus"]):
+        for m, (p, lo, hi) in r.profiles.items():
+            for k, tau in enumerate(r.taus):
                 add(g, "performance_profile", "fraction of runs > tau", p[k], lo[k], hi[k], m, x=float(tau),
                     n_runs=len(g.seeds[m]), n_tasks=len(g.tasks))
-        for (axis, m), (grid, p, lo, hi) in sorted(r["efficiency"].items()):
+        for (axis, m), (grid, p, lo, hi) in sorted(r.efficiency.items()):
             for k, xv in enumerate(grid):
                 add(g, f"sample_efficiency_{axis}", "iqm", p[k], lo[k], hi[k], m, x=float(xv),
                     n_runs=len(g.seeds[m]), n_tasks=len(g.tasks))
-        for row in r["per_task"].to_dict("records"):
+        for row in r.per_task.to_dict("records"):
             add(g, "per_task", "mean", row["score"], row["ci_low"], row["ci_high"], row["method"], task=row["task"],
                 n_runs=row["seeds"], n_tasks=1)
             add(g, "per_task_pretrained", "mean", row["start"], row["start_low"], row["start_high"], row["method"],
                 task=row["task"], n_runs=row["seeds"], n_tasks=1)
             add(g, "per_task_improvement", "mean of final - pretrained", row["improvement"], row["improvement_low"],
                 row["improvement_high"], row["method"], task=row["task"], n_runs=row["seeds"], n_tasks=1)
-        for (task, m), (grid, p, lo, hi, n) in sorted(r["task_curves"].items()):
+        for (task, m), (grid, p, lo, hi, n) in sorted(r.task_curves.items()):
             for k, xv in enumerate(grid):
                 add(g, "learning_curve_env_steps", "mean", p[k], lo[k], hi[k], m, task=task, x=float(xv),
                     n_runs=n, n_tasks=1)

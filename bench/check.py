@@ -23,7 +23,7 @@ from bench.config import BUDGETS, Budget, get_budget, stable_hash
 from bench.overrides import policy_settings
 from bench.pretrain import FAMILIES
 from bench.registry import METHODS, SUITES
-from bench.spec import TIMING_COLUMNS, TrialSpec
+from bench.spec import TIMING_COLUMNS, TrialResult, TrialSpec
 from bench.suite import EnvSpec, Suite
 
 
@@ -64,20 +64,20 @@ def untimed(records: list[dict]) -> list[dict]:
     return [{k: v for k, v in r.items() if k not in TIMING_COLUMNS} for r in records]
 
 
-def method_smoke(name: str, task: str, result: dict | None = None) -> dict:
+def method_smoke(name: str, task: str, result: TrialResult | None = None) -> TrialResult:
     """A smoke trial on toy `task` runs and writes well-formed rows; -> the trial's result."""
     from bench.trial import run_trial
 
     result = result or run_trial(TrialSpec("toy", task, name, 0, "smoke"))
-    last = str(result["error"]).strip().splitlines()[-1:]
-    require(result["status"] == "ok", f"the smoke trial failed: {last}")
-    recs, cls = result["records"], METHODS.get(name)
+    last = result.error.strip().splitlines()[-1:]
+    require(result.ok, f"the smoke trial failed: {last}")
+    recs, cls = result.records, METHODS.get(name)
     budget = SUITES.get("toy")().budget(get_budget("smoke"))
     require(len(recs) >= 2, "a trial needs an evaluation at env step 0 and at least one after training")
     require(recs[0]["env_steps"] == 0 and recs[0]["grad_steps"] == 0, "the first evaluation must precede training")
     require(recs[-1]["env_steps"] >= budget.env_steps, "the trial stopped before its budget")
     act_steps = SUITES.get("toy")().spec(task).act_steps
-    over = budget.env_steps + cls.n_envs(cls.Config(**result["meta"]["config"])) * act_steps
+    over = budget.env_steps + cls.n_envs(cls.Config(**result.meta["config"])) * act_steps
     require(recs[-1]["env_steps"] <= over, "the trial ran more than one vector step past its budget: collect "
                                            "through ctx.step_collector() or group_rollout, which stop at it")
     require(recs[-1]["nfe"] > 0, "no forward passes counted: sample through the policy (ctx.policy)")
@@ -88,7 +88,7 @@ def method_smoke(name: str, task: str, result: dict | None = None) -> dict:
     return result
 
 
-def method_deterministic(name: str, task: str, first: dict | None = None) -> None:
+def method_deterministic(name: str, task: str, first: TrialResult | None = None) -> None:
     """The same spec run twice, the second in an empty cache (building demos and the checkpoint anew), gives
     the same rows bit for bit, timings aside."""
     import os
@@ -107,8 +107,8 @@ def method_deterministic(name: str, task: str, first: dict | None = None) -> Non
                 del os.environ["DIFFRL_BENCH_CACHE"]
             else:
                 os.environ["DIFFRL_BENCH_CACHE"] = old
-    require(second["status"] == "ok", "the second run failed")
-    require(untimed(first["records"]) == untimed(second["records"]),
+    require(second.ok, "the second run failed")
+    require(untimed(first.records) == untimed(second.records),
             "two runs of one spec differ: draw every random number from ctx.generator (or seeded generators), "
             "never from global RNGs or the clock")
 
@@ -233,8 +233,8 @@ def suite_smoke(name: str, method: str = "gaussian_ppo") -> None:
 
     suite = SUITES.get(name)()
     result = run_trial(TrialSpec(name, suite.default_tasks[0], method, 0, "smoke"))
-    last = str(result["error"]).strip().splitlines()[-1:]
-    require(result["status"] == "ok", f"a {method} smoke trial failed: {last}")
+    last = result.error.strip().splitlines()[-1:]
+    require(result.ok, f"a {method} smoke trial failed: {last}")
 
 
 # --- running them -----------------------------------------------------------------------------------

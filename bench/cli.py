@@ -192,17 +192,17 @@ def cmd_run(args) -> int:
             raise UserError("--gpus-per-trial > 0 but no CUDA device is available; use --gpus-per-trial 0")
     summary = run_sweep(grid, Path(args.results), args.scheduler, args.workers, args.ray_address,
                         args.gpus_per_trial, log=lambda s: print(s, flush=True))
-    if summary.get("disk_full"):
-        print(f"bench: error: {summary['disk_full']}", file=sys.stderr, flush=True)
+    if summary.disk_full:
+        print(f"bench: error: {summary.disk_full}", file=sys.stderr, flush=True)
         return 1
-    if summary.get("stopped_by"):
-        name = signal.Signals(summary["stopped_by"]).name
-        print(f"stopped by {name}: {summary['ran']} trials finished ({summary['failed']} failed) and saved, "
-              f"{summary['not_run']} not finished; rerun the same command to resume", flush=True)
-        return 128 + int(summary["stopped_by"])
-    print(f"done: {summary['ran']} ran, {summary['failed']} failed; results in {args.results}/")
-    if summary["failed"]:
-        for label in summary["failed_trials"]:
+    if summary.stopped_by:
+        name = signal.Signals(summary.stopped_by).name
+        print(f"stopped by {name}: {summary.ran} trials finished ({summary.failed} failed) and saved, "
+              f"{summary.not_run} not finished; rerun the same command to resume", flush=True)
+        return 128 + int(summary.stopped_by)
+    print(f"done: {summary.ran} ran, {summary.failed} failed; results in {args.results}/")
+    if summary.failed:
+        for label in summary.failed_trials:
             print(f"failed: {label}")
         return 1  # a script or CI job can tell: 0 only when every trial it ran is ok
     return 0

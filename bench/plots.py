@@ -11,7 +11,7 @@ import math
 
 import numpy as np
 
-from bench.analysis import AXES, Group
+from bench.analysis import AXES, Group, GroupResult
 
 RC = {"svg.hashsalt": "diffrl-bench", "svg.fonttype": "none", "font.family": "DejaVu Sans", "font.size": 9,
       "axes.grid": True, "grid.alpha": 0.3, "path.simplify": True}
@@ -146,22 +146,22 @@ def task_curves(g: Group, curves: dict) -> object:
     return fig
 
 
-def group_figures(r: dict) -> dict[str, tuple[bytes, bytes]]:
+def group_figures(r: GroupResult) -> dict[str, tuple[bytes, bytes]]:
     """One analysis group -> {figure name: (png, svg)}, in a fixed order."""
     import matplotlib
 
-    g = r["group"]
+    g = r.group
     out = {}
     with matplotlib.rc_context(RC):
         builders = []
         if g.matrices:
-            builders += [("aggregates", lambda: aggregate_intervals(g, r["aggregates"])),
-                         ("profiles", lambda: performance_profiles(g, r["taus"], r["profiles"]))]
+            builders += [("aggregates", lambda: aggregate_intervals(g, r.aggregates)),
+                         ("profiles", lambda: performance_profiles(g, r.taus, r.profiles))]
             if len(g.matrices) > 1:
-                builders.append(("improvement", lambda: improvement_heatmap(g, r["poi"])))
-            builders += [(f"efficiency_{a}", lambda a=a: efficiency_curves(g, r["efficiency"], a)) for a in AXES]
-        if r["task_curves"]:
-            builders.append(("task_curves", lambda: task_curves(g, r["task_curves"])))
+                builders.append(("improvement", lambda: improvement_heatmap(g, r.poi)))
+            builders += [(f"efficiency_{a}", lambda a=a: efficiency_curves(g, r.efficiency, a)) for a in AXES]
+        if r.task_curves:
+            builders.append(("task_curves", lambda: task_curves(g, r.task_curves)))
         for name, build in builders:
             out[name] = _render(build())
     return out

@@ -23,6 +23,7 @@ import pandas as pd
 
 from bench import analysis, stats
 from bench import results as res
+from bench.analysis import Analysis, GroupResult
 from bench.errors import UserError
 
 Cell = str | tuple[str, float]  # text, or (text, sort key)
@@ -42,13 +43,13 @@ def _slug(text: str) -> str:
     return re.sub(r"[^A-Za-z0-9._-]+", "-", str(text))
 
 
-def aggregate_table(r: dict) -> Table:
-    g, agg, ranks = r["group"], r["aggregates"], r["ranks"]
+def aggregate_table(r: GroupResult) -> Table:
+    g, agg, ranks = r.group, r.aggregates, r.ranks
     names = sorted(agg, key=lambda m: (-agg[m]["iqm"][0], m))
-    comp = r["compute"]
+    comp = r.compute
     order = {m: int(ranks[m].lstrip("=")) if ranks[m] != analysis.UNRANKED else 10**6 for m in ranks}
     rows = [[(ranks[m], order[m]), m, comp[m]["eval_sampler"], str(len(g.tasks)), str(len(g.seeds[m])),
-             _ci(r["pretrained"][m]["iqm"]), _ci(agg[m]["iqm"]), _ci(r["improvement"][m]["iqm"]),
+             _ci(r.pretrained[m]["iqm"]), _ci(agg[m]["iqm"]), _ci(r.improvement[m]["iqm"]),
              _ci(agg[m]["mean"]), _ci(agg[m]["median"]), _ci(agg[m]["optimality_gap"]),
              _num(comp[m]["env_steps"], 0), _num(comp[m]["grad_steps"], 0), _num(comp[m]["nfe"], 0),
              _num(comp[m]["wall_s"], 0)]
@@ -58,42 +59,42 @@ def aggregate_table(r: dict) -> Table:
             "wall s/run"], rows
 
 
-def headline_table(result: dict) -> Table:
+def headline_table(result: Analysis) -> Table:
     """One row per method, one column per (suite, budget) group: final IQM [95% CI], its rank and runs per task
     ('not in the aggregates' where the method lacks a run on some task of the group)."""
-    groups = result["groups"]
-    methods = sorted({m for r in groups for m in r["group"].methods})
+    groups = result.groups
+    methods = sorted({m for r in groups for m in r.group.methods})
     rows = []
     for m in methods:
-        used = (r["compute"][m]["eval_sampler"] for r in groups if m in r["compute"])
+        used = (r.compute[m]["eval_sampler"] for r in groups if m in r.compute)
         row: list[Cell] = [m, analysis.merge_samplers(used)]
         for r in groups:
-            if m in r["aggregates"]:
-                p, lo, hi = r["aggregates"][m]["iqm"]
-                row.append((f"{p:.1f} [{lo:.1f}, {hi:.1f}] rank {r['ranks'][m]}, {len(r['group'].seeds[m])} "
+            if m in r.aggregates:
+                p, lo, hi = r.aggregates[m]["iqm"]
+                row.append((f"{p:.1f} [{lo:.1f}, {hi:.1f}] rank {r.ranks[m]}, {len(r.group.seeds[m])} "
                             f"run(s)/task", p))
             else:
                 row.append("not in the aggregates")
         rows.append(row)
-    first = groups[0]["aggregates"] if groups else {}
+    first = groups[0].aggregates if groups else {}
     rows.sort(key=lambda row: (-first[row[0]]["iqm"][0] if row[0] in first else math.inf, row[0]))
-    return ["method", "eval sampler"] + [r["group"].label for r in groups], rows
+    return ["method", "eval sampler"] + [r.group.label for r in groups], rows
 
 
-def task_table(r: dict) -> Table:
+def task_table(r: GroupResult) -> Table:
     rows = [[d["task"], d["method"], d["eval_sampler"], str(d["seeds"]),
              _ci((d["start"], d["start_low"], d["start_high"])),
              _ci((d["score"], d["ci_low"], d["ci_high"])),
              _ci((d["improvement"], d["improvement_low"], d["improvement_high"])),
              _num(d["success_rate"]), _num(d["return_mean"], 3), _num(d["env_steps"], 0), _num(d["grad_steps"], 0),
-             _num(d["nfe"], 0), _num(d["wall_s"], 1)] for d in r["per_task"].to_dict("records")]
+             _num(d["nfe"], 0), _num(d["wall_s"], 1)] for d in r.per_task.to_dict("records")]
     return ["task", "method", "eval sampler", "seeds", "pretrained (step 0) [95% CI]", "final [95% CI]",
             "improvement [95% CI]", "success rate", "return", "env steps", "optimizer steps", "nfe", "wall s"], rows
 
 
-def poi_table(r: dict) -> Table:
-    names = sorted(r["group"].matrices)
-    rows = [[x] + ["—" if x == y else _ci(r["poi"][(x, y)], 2) for y in names] for x in names]
+def poi_table(r: GroupResult) -> Table:
+    names = sorted(r.group.matrices)
+    rows = [[x] + ["—" if x == y else _ci(r.poi[(x, y)], 2) for y in names] for x in names]
     return ["P(row > column)"] + names, rows
 
 
@@ -188,15 +189,15 @@ INTRO = ("Score: normalized score of each trial's final evaluation (not best-so-
          "P(X > Y): Mann-Whitney U / (n m) averaged over tasks, ties count 1/2.")
 
 
-def _sections(df: pd.DataFrame, result: dict, figs: dict[str, dict[str, tuple[bytes, bytes]]]) -> list[tuple]:
+def _sections(df: pd.DataFrame, result: Analysis, figs: dict[str, dict[str, tuple[bytes, bytes]]]) -> list[tuple]:
     """The report as (kind, payload) items: ("h2"|"h3"|"p", text), ("table", Table, id), ("figs", [(name, png)])."""
     out: list[tuple] = []
-    if result["groups"]:
+    if result.groups:
         out += [("h2", "Headline: final IQM per suite"),
                 ("p", "Each group's final-score IQM with its 95% CI and rank (details in its section below)."),
                 ("table", headline_table(result), "headline")]
-    for i, r in enumerate(result["groups"]):
-        g = r["group"]
+    for i, r in enumerate(result.groups):
+        g = r.group
         out.append(("h2", f"{g.label}"))
         out.append(("p", f"Tasks: {', '.join(g.tasks)}. Methods: {', '.join(g.methods)}."))
         if g.suite == analysis.ALL_SUITES:
@@ -221,7 +222,7 @@ def _sections(df: pd.DataFrame, result: dict, figs: dict[str, dict[str, tuple[by
                                                      "reason"]), f"miss{i}"),
                 ("h3", "Figures"), ("figs", [(n, p) for n, (p, _) in figs[i].items()])]
     out += [("h2", "Failed trials"), ("table", failed_table(df), "failed")]
-    sup = result["superseded"]
+    sup = result.superseded
     if len(sup):
         out += [("h2", "Superseded trials (same cell, another config hash; the last finished one is used)"),
                 ("table", _records_table(sup.astype(str).to_dict("records"), list(sup.columns)), "superseded")]
@@ -279,16 +280,16 @@ def _json_safe(v):
     return v
 
 
-def write_numbers(out_dir: Path, result: dict, reps: int, seed: int) -> None:
+def write_numbers(out_dir: Path, result: Analysis, reps: int, seed: int) -> None:
     rows = analysis.long_rows(result)
     cols = ["section", "suite", "budget", "method", "versus", "task", "metric", "x", "estimate", "ci_low", "ci_high",
             "n_runs", "n_tasks"]
     frame = pd.DataFrame(rows, columns=cols)
     frame.to_csv(out_dir / "aggregates.csv", index=False, float_format="%.10g")
-    groups = [{"suite": r["group"].suite, "budget": r["group"].budget, "tasks": r["group"].tasks,
-               "methods": r["group"].methods, "seeds_used": r["group"].seeds, "ranks_iqm": r["ranks"],
-               "excluded": r["group"].excluded, "dropped": r["group"].dropped, "missing": r["group"].missing}
-              for r in result["groups"]]
+    groups = [{"suite": r.group.suite, "budget": r.group.budget, "tasks": r.group.tasks,
+               "methods": r.group.methods, "seeds_used": r.group.seeds, "ranks_iqm": r.ranks,
+               "excluded": r.group.excluded, "dropped": r.group.dropped, "missing": r.group.missing}
+              for r in result.groups]
     doc = {"settings": {"reps": reps, "seed": seed, "level": stats.LEVEL, "gamma": stats.GAMMA,
                         "bootstrap": "stratified over runs within tasks; percentile intervals",
                         "grid_points": analysis.GRID_POINTS, "tau_points": analysis.TAU_POINTS},
@@ -314,8 +315,8 @@ def generate(results_dirs: Path | list[Path], out_dir: Path, reps: int = stats.D
     from bench.plots import group_figures
 
     figs = []
-    for r in result["groups"]:
-        prefix = f"{_slug(r['group'].suite)}_{_slug(r['group'].budget)}_"
+    for r in result.groups:
+        prefix = f"{_slug(r.group.suite)}_{_slug(r.group.budget)}_"
         named = {prefix + n: v for n, v in group_figures(r).items()}
         for n, (png, svg) in named.items():
             (fig_dir / f"{n}.png").write_bytes(png)

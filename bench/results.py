@@ -13,7 +13,7 @@ import pandas as pd
 
 from bench import RESULTS_SCHEMA_VERSION
 from bench.errors import UserError
-from bench.spec import VOLATILE_COLUMNS
+from bench.spec import VOLATILE_COLUMNS, TrialResult
 
 RESULTS_FILE = "results.parquet"
 KEY = ["suite", "task", "method", "seed", "budget", "config_hash"]
@@ -32,23 +32,23 @@ def trial_id(key: dict[str, Any]) -> str:
     return "/".join(str(key[k]) for k in KEY)
 
 
-def records_to_frame(result: dict[str, Any], chash: str, finished_at: str) -> pd.DataFrame:
+def records_to_frame(result: TrialResult, chash: str, finished_at: str) -> pd.DataFrame:
     """A run_trial() result -> rows with the COLUMNS schema."""
-    s = result["spec"]
+    s = result.spec
     key = {"suite": s.suite, "task": s.task, "method": s.method, "seed": s.seed, "budget": s.budget,
            "config_hash": chash}
-    meta = dict(result["meta"])
+    meta = dict(result.meta)
     config = json.dumps(meta.pop("config", {}), sort_keys=True, default=str)
     attempts = int(meta.pop("attempts", 1))
     resume_exact = bool(meta.get("resume_exact", True))
-    base = {**key, "trial_id": trial_id(key), "status": result["status"], "error": result["error"],
+    base = {**key, "trial_id": trial_id(key), "status": result.status, "error": result.error,
             "config": config, "meta": json.dumps(meta, sort_keys=True, default=str),
             "resume_exact": resume_exact, "schema_version": RESULTS_SCHEMA_VERSION, "finished_at": finished_at,
             "attempts": attempts}
     rows = [{**base, **{k: v for k, v in r.items() if k != "metrics"},
-             "metrics": json.dumps(r["metrics"], sort_keys=True)} for r in result["records"]]
+             "metrics": json.dumps(r["metrics"], sort_keys=True)} for r in result.records]
     if not rows:
-        rows = [{**base, "eval_index": -1, "wall_s": result.get("wall_s", float("nan")), "metrics": "{}"}]
+        rows = [{**base, "eval_index": -1, "wall_s": result.wall_s, "metrics": "{}"}]
     return pd.DataFrame(rows).reindex(columns=COLUMNS)
 
 

@@ -5,6 +5,7 @@ the trials in flight, and a rerun of the same command resumes."""
 from __future__ import annotations
 
 import errno
+import math
 import os
 import signal
 import subprocess
@@ -20,7 +21,8 @@ from bench.checkpoint import checkpoint_path
 from bench.curves import curves_frame, load_curves, merge_curves, write_curves
 from bench.errors import UserError
 from bench.overrides import config_hash, validate_spec
-from bench.trial import TrialSpec, run_trial
+from bench.spec import SweepSummary, TrialResult, TrialSpec
+from bench.trial import run_trial
 
 
 def git_revision() -> str:
@@ -150,7 +152,7 @@ class Progress:
 
 
 def run_sweep(grid: list[TrialSpec], results_dir: Path, scheduler: str = "ray", workers: int | None = None,
-              ray_address: str | None = None, gpus_per_trial: float = 0.0, log=print) -> dict[str, int]:
+              ray_address: str | None = None, gpus_per_trial: float = 0.0, log=print) -> SweepSummary:
     results_dir = Path(results_dir).resolve()
     res.check_writable(results_dir)
     with res.ResultsLock(results_dir):
@@ -164,25 +166,25 @@ def run_sweep(grid: list[TrialSpec], results_dir: Path, scheduler: str = "ray", 
         log(f"{len(grid)} trials: {len(grid) - len(todo)} already done, {len(todo)} to run "
             f"({scheduler}) -> {results_dir}")
         if not todo:
-            return {"total": len(grid), "ran": 0, "failed": 0, "failed_trials": []}
+            return SweepSummary(len(grid))
         rev = git_revision()
         prog = _progress(todo, results_dir, 1 if scheduler == "serial" else (workers or os.cpu_count() or 1))
 
         failed_trials: list[str] = []
         disk_full = ""
 
-        def on_result(result):
+        def on_result(result: TrialResult):
             nonlocal table, curves
-            ok = result["status"] == "ok"
+            ok = result.ok
             if not ok:
-                failed_trials.append(result["spec"].label)
+                failed_trials.append(result.spec.label)
             prog.done += ok
             prog.failed += not ok
             stamp = datetime.now(UTC).isoformat(timespec="seconds")
-            merged = res.merge(table, res.records_to_frame(result, hashes[result["spec"]], stamp))
-            key = {k: getattr(result["spec"], k) for k in ("suite", "task", "method", "seed", "budget")}
-            key["config_hash"] = hashes[result["spec"]]
-            merged_curves = merge_curves(curves, curves_frame(key, res.trial_id(key), result.get("curve", [])))
+            merged = res.merge(table, res.records_to_frame(result, hashes[result.spec], stamp))
+            key = {k: getattr(result.spec, k) for k in ("suite", "task", "method", "seed", "budget")}
+            key["config_hash"] = hashes[result.spec]
+            merged_curves = merge_curves(curves, curves_frame(key, res.trial_id(key), result.curve))
             try:
                 # curves first: killed between the two, the trial is not done and its rerun replaces its curve
                 write_curves(results_dir, merged_curves)
@@ -191,21 +193,20 @@ def run_sweep(grid: list[TrialSpec], results_dir: Path, scheduler: str = "ray", 
                 if exc.errno in (errno.ENOSPC, errno.EDQUOT):
                     raise DiskFull(f"no space left writing {results_dir / res.RESULTS_FILE}: the "
                                    f"{prog.done + prog.failed} trials finished before are saved, "
-                                   f"{result['spec'].label} keeps its checkpoint; free space and rerun the "
+                                   f"{result.spec.label} keeps its checkpoint; free space and rerun the "
                                    "same command to resume") from None
                 raise
             table, curves = merged, merged_curves
-            ckpt = checkpoint_path(result["spec"], hashes[result["spec"]])
+            ckpt = checkpoint_path(result.spec, hashes[result.spec])
             if ckpt is not None:
                 ckpt.unlink(missing_ok=True)  # only after its rows are safely on disk
-            secs = result["records"][-1]["wall_s"] if result["records"] else result.get("wall_s", 0.0)
-            first_err = result["error"].splitlines()[0] if result["error"] else ""
-            status = "ok" if ok else f"FAILED: {first_err}"
-            if result.get("resumed_at") is not None:
-                status += f", resumed from its checkpoint at env step {result['resumed_at']}"
-            if result["meta"].get("attempts", 1) > 1:
-                status += f", attempt {result['meta']['attempts']}"
-            log(prog.line(result["spec"].label, status, secs))
+            secs = result.seconds if math.isfinite(result.seconds) else 0.0
+            status = "ok" if ok else f"FAILED: {result.first_error_line}"
+            if result.resumed_at is not None:
+                status += f", resumed from its checkpoint at env step {result.resumed_at}"
+            if result.meta.get("attempts", 1) > 1:
+                status += f", attempt {result.meta['attempts']}"
+            log(prog.line(result.spec.label, status, secs))
 
         if scheduler not in ("serial", "ray"):
             raise UserError(f"unknown scheduler {scheduler!r}; accepted: ray, serial")
@@ -227,9 +228,8 @@ def run_sweep(grid: list[TrialSpec], results_dir: Path, scheduler: str = "ray", 
             disk_full = str(exc)
         finally:
             stop.restore()
-        return {"total": len(grid), "ran": prog.done + prog.failed, "failed": prog.failed,
-                "failed_trials": failed_trials, "stopped_by": stop.signum,
-                "not_run": len(todo) - prog.done - prog.failed, "disk_full": disk_full}
+        return SweepSummary(len(grid), prog.done + prog.failed, prog.failed, failed_trials, stop.signum,
+                            len(todo) - prog.done - prog.failed, disk_full)
 
 
 def _progress(todo: list[TrialSpec], results_dir: Path, workers: int) -> Progress:
@@ -326,18 +326,18 @@ def _run_ray(todo, rev, workers, address, gpus, on_result, prog, stop: StopReque
                     if stop.signum is not None:  # stopping (a terminal's Ctrl-C also reaches the workers)
                         continue
                     if isinstance(exc, ray.exceptions.OutOfMemoryError):  # a retry would only be killed again
-                        result = {"spec": spec, "status": "failed", "records": [], "meta": {},
-                                  "error": "killed by Ray's memory monitor (the node ran out of memory); "
-                                           f"lower the workers or set --memory-per-trial: {exc}"}
-                        result["meta"]["attempts"] = attempt
+                        result = TrialResult.failed(spec, "killed by Ray's memory monitor (the node ran out of "
+                                                    "memory); lower the workers or set --memory-per-trial: "
+                                                    f"{exc}")
+                        result.meta["attempts"] = attempt
                         on_result(result)
                         continue
                     if attempt <= max_retries:
                         pending[remote.remote(spec, rev)] = (spec, attempt + 1)
                         continue
-                    result = {"spec": spec, "status": "failed", "records": [], "meta": {},
-                              "error": f"worker lost {attempt} times; last: {type(exc).__name__}: {exc}"}
-                result["meta"]["attempts"] = attempt
+                    result = TrialResult.failed(spec, f"worker lost {attempt} times; last: "
+                                                f"{type(exc).__name__}: {exc}")
+                result.meta["attempts"] = attempt
                 on_result(result)
     finally:
         if started and ray.is_initialized():

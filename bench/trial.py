@@ -27,7 +27,7 @@ from bench.pretrain import build_policy, pretrain
 from bench.results import trial_id
 from bench.rollout import Counters
 from bench.seeding import derive_seed, seed_everything
-from bench.spec import TrialSpec
+from bench.spec import TrialResult, TrialSpec
 from bench.suite import state_from_tensors, wrap_env
 
 
@@ -43,8 +43,8 @@ def versions() -> dict[str, str]:
     return out
 
 
-def run_trial(spec: TrialSpec, git_rev: str = "") -> dict[str, Any]:
-    """Run a trial; never raises. -> {"spec", "status", "records", "meta", "error"}."""
+def run_trial(spec: TrialSpec, git_rev: str = "") -> TrialResult:
+    """Run a trial; never raises: a failure is a result with status "failed" and its traceback."""
     t0 = time.perf_counter()
     meta = {"versions": versions(), "git_rev": git_rev, "hardware": f"{platform.machine()} {spec.threads} thread(s)"}
     try:
@@ -52,12 +52,10 @@ def run_trial(spec: TrialSpec, git_rev: str = "") -> dict[str, Any]:
         with memory_limit(spec.memory_mb):
             records, more, resumed, curve = _run(spec, t0)
         meta.update(more)
-        return {"spec": spec, "status": "ok", "records": records, "meta": meta, "error": "", "resumed_at": resumed,
-                "curve": curve}
+        return TrialResult(spec, "ok", records, meta, curve=curve, resumed_at=resumed)
     except Exception as exc:  # a failing trial is recorded, never fatal to the sweep
         err = f"{type(exc).__name__}: {exc}\n{traceback.format_exc()}"
-        return {"spec": spec, "status": "failed", "records": [], "meta": meta, "error": err,
-                "wall_s": time.perf_counter() - t0}
+        return TrialResult.failed(spec, err, meta, wall_s=time.perf_counter() - t0)
 
 
 def pretrain_args(spec: TrialSpec, device: str = "cpu") -> tuple:

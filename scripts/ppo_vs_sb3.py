@@ -70,9 +70,9 @@ def run_ours(seed: int, steps: int) -> dict:
     t0 = time.perf_counter()
     res = run_trial(spec)  # never raises
     wall = time.perf_counter() - t0
-    if res["status"] != "ok":
-        raise RuntimeError(res["error"])
-    cfg, pol = res["meta"]["config"], res["meta"]["policy_settings"]
+    if not res.ok:
+        raise RuntimeError(res.error)
+    cfg, pol = res.meta["config"], res.meta["policy_settings"]
     print("ours: effective config", json.dumps({"method": cfg, **{k: pol[k] for k in ("gaussian", "chunk")}}),
           "\nours: built nets", json.dumps(nets), flush=True)
     want = {"init": "scratch", "n_envs": 1, "n_steps": 2048, "batch_size": 64, "update_epochs": 10, "clip": 0.2,
@@ -84,8 +84,8 @@ def run_ours(seed: int, steps: int) -> dict:
     bad = {k: (v, got.get(k, nets.get(k))) for k, v in want.items() if got.get(k, nets.get(k)) != v}
     if bad:
         raise RuntimeError(f"effective config differs from SB3's settings (want, got): {bad}")
-    rows = [{k: r[k] for k in ("env_steps", "return_mean", "normalized_score")} for r in res["records"]]
-    return {"rows": rows, "wall_s": wall, "eval_s": sum(r.get("eval_s", np.nan) for r in res["records"]),
+    rows = [{k: r[k] for k in ("env_steps", "return_mean", "normalized_score")} for r in res.records]
+    return {"rows": rows, "wall_s": wall, "eval_s": sum(r.get("eval_s", np.nan) for r in res.records),
             "settings": {"overrides": dict(OVERRIDES), "method": cfg, "built": nets,
                          "policy (std_*: BC's; the method resets them)": {k: pol[k] for k in ("gaussian", "chunk")}}}
 

@@ -287,9 +287,9 @@ def test_custom_budget_is_typed_validated_recorded_and_hashed(capfd, tmp_path):
     spec = TrialSpec("toy", "bandit", "dppo", 0, "smoke", (("budget.env_steps", "500"),))
     assert config_hash(spec) != config_hash(TrialSpec("toy", "bandit", "dppo", 0, "smoke"))
     result = run_trial(spec)
-    assert result["status"] == "ok", result["error"]
-    assert result["meta"]["budget_spec"]["env_steps"] == 500
-    assert 500 <= result["records"][-1]["env_steps"] <= 500 + 8 * 1
+    assert result.ok, result.error
+    assert result.meta["budget_spec"]["env_steps"] == 500
+    assert 500 <= result.records[-1]["env_steps"] <= 500 + 8 * 1
 
 
 def test_build_progress_is_printed_and_the_plan_counts_pretraining_to_build(capfd, tmp_path, monkeypatch):

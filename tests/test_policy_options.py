@@ -52,7 +52,7 @@ def test_obs_history_stacks_decision_points_and_restarts_on_episode_end():
 ])
 def test_trial_runs_with_policy_options(sets):
     r = run_trial(TrialSpec("toy", "reach", "dppo", 0, "smoke", sets))
-    assert r["status"] == "ok", r["error"]
+    assert r.ok, r.error
     method, ctx = build_method(TrialSpec("toy", "reach", "dppo", 0, "smoke", sets))
     assert ctx.env.reset().shape[1] == ctx.policy_spec.obs_dim
     ctx.env.close()

@@ -37,12 +37,12 @@ def _run_and_resume(spec: TrialSpec, tmp_path, monkeypatch, at_eval: int = 2):
 
     monkeypatch.setattr(trial_mod, "save_checkpoint", keep_mid)
     full = run_trial(spec)
-    assert full["status"] == "ok", full["error"]
-    assert mid.exists() and len(full["records"]) > at_eval
+    assert full.ok, full.error
+    assert mid.exists() and len(full.records) > at_eval
     shutil.copy(mid, checkpoint_path(spec, config_hash(spec)))
     resumed = run_trial(spec)
-    assert resumed["status"] == "ok", resumed["error"]
-    assert resumed["resumed_at"] is not None
+    assert resumed.ok, resumed.error
+    assert resumed.resumed_at is not None
     return full, resumed
 
 
@@ -56,8 +56,8 @@ CASES = [("toy", "reach", "gaussian_ppo"), ("toy", "reach", "dppo"), ("toy", "re
 def test_resume_from_mid_trial_checkpoint_is_bit_exact(suite, task, method, tmp_path, monkeypatch):
     spec = TrialSpec(suite, task, method, 0, "smoke", checkpoint_dir=str(tmp_path / "ckpt"))
     full, resumed = _run_and_resume(spec, tmp_path, monkeypatch)
-    assert _without_timing(resumed["records"]) == _without_timing(full["records"])
-    assert full["meta"]["resume_exact"] and resumed["meta"]["resume_exact"]
+    assert _without_timing(resumed.records) == _without_timing(full.records)
+    assert full.meta["resume_exact"] and resumed.meta["resume_exact"]
 
 
 def test_env_without_snapshot_restarts_episodes_and_says_so(tmp_path, monkeypatch):
@@ -65,12 +65,12 @@ def test_env_without_snapshot_restarts_episodes_and_says_so(tmp_path, monkeypatc
     monkeypatch.setattr("suites.toy.ToyVecEnv.get_state", lambda self: None)
     spec = TrialSpec("toy", "reach", "gaussian_ppo", 0, "smoke", checkpoint_dir=str(tmp_path / "ckpt"))
     full, resumed = _run_and_resume(spec, tmp_path, monkeypatch)
-    assert full["meta"]["resume_exact"] and not resumed["meta"]["resume_exact"]
+    assert full.meta["resume_exact"] and not resumed.meta["resume_exact"]
     # group methods reset every env to given states each iteration: still exact
     spec = TrialSpec("toy", "reach", "grpo", 0, "smoke", checkpoint_dir=str(tmp_path / "ckpt2"))
     full, resumed = _run_and_resume(spec, tmp_path, monkeypatch)
-    assert resumed["meta"]["resume_exact"]
-    assert _without_timing(resumed["records"]) == _without_timing(full["records"])
+    assert resumed.meta["resume_exact"]
+    assert _without_timing(resumed.records) == _without_timing(full.records)
 
 
 @pytest.mark.slow
@@ -99,8 +99,8 @@ def test_gym_training_episodes_run_to_their_natural_end(monkeypatch):
     monkeypatch.setattr(StepCollector, "restart", count_restart)
     monkeypatch.setattr(GymChunkVecEnv, "step_chunk", track)
     result = run_trial(TrialSpec("gym", "hopper", "gaussian_ppo", 0, "smoke"))
-    assert result["status"] == "ok", result["error"]
-    assert len(result["records"]) > 50  # evaluated every 40 env steps
+    assert result.ok, result.error
+    assert len(result.records) > 50  # evaluated every 40 env steps
     assert len(restarts) == 2  # once when the collector is built, once when fine-tuning starts
     assert ended, "no training episode ended"
     assert all(term or length == 1000 for length, term in ended)
@@ -190,7 +190,7 @@ def test_corrupt_cache_entries_are_rebuilt_with_the_same_bits(tmp_path, monkeypa
     monkeypatch.setenv("DIFFRL_BENCH_CACHE", str(tmp_path))
     spec = TrialSpec("toy", "reach", "dppo", 0, "smoke")
     intact = run_trial(spec)
-    assert intact["status"] == "ok", intact["error"]
+    assert intact.ok, intact.error
     demos = next(tmp_path.glob("demos/**/*.npz"))
     ckpt = next(tmp_path.glob("policies/**/*.pt"))
     demo_bytes, ckpt_bytes = demos.read_bytes(), ckpt.read_bytes()
@@ -199,8 +199,8 @@ def test_corrupt_cache_entries_are_rebuilt_with_the_same_bits(tmp_path, monkeypa
     capfd.readouterr()
     healed = run_trial(spec)
     err = capfd.readouterr().err
-    assert healed["status"] == "ok", healed["error"]
-    assert _without_timing(healed["records"]) == _without_timing(intact["records"])
+    assert healed.ok, healed.error
+    assert _without_timing(healed.records) == _without_timing(intact.records)
     assert demos.read_bytes() == demo_bytes and ckpt.read_bytes() == ckpt_bytes  # rebuilt bit for bit
     warnings = [line for line in err.splitlines() if line.startswith("bench: warning:")]
     assert len(warnings) == 2 and all("moved to" in w and "rebuilt" in w for w in warnings)
@@ -209,7 +209,7 @@ def test_corrupt_cache_entries_are_rebuilt_with_the_same_bits(tmp_path, monkeypa
     flipped = bytearray(demo_bytes)
     flipped[len(flipped) // 2] ^= 0xFF
     demos.write_bytes(bytes(flipped))
-    assert run_trial(spec)["status"] == "ok" and demos.read_bytes() == demo_bytes
+    assert run_trial(spec).ok and demos.read_bytes() == demo_bytes
 
 
 def test_a_damaged_gym_expert_is_moved_aside_and_retrained_to_the_same_weights(tmp_path, monkeypatch, capfd):
@@ -241,7 +241,7 @@ def test_build_method_iterations_reproduce_the_trials_curve(method):
     """A method from build_method (diagnostics: scripts/update_size.py, bench perf) trains exactly as the
     trial does: the same first-iteration metrics, continuing rollouts included."""
     spec = TrialSpec("toy", "reach", method, 0, "smoke")
-    curve = run_trial(spec)["curve"]
+    curve = run_trial(spec).curve
     m, ctx = trial_mod.build_method(spec)
     metrics = [m.train_iteration() for _ in range(2)]
     ctx.env.close()

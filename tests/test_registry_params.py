@@ -40,14 +40,14 @@ def _smoke(method: str, task: str) -> dict:
 @pytest.mark.parametrize("method", METHOD_NAMES)
 def test_smoke_trial(method, task):
     result = _smoke(method, task)
-    assert result["status"] == "ok", result["error"]
-    recs = result["records"]
+    assert result.ok, result.error
+    recs = result.records
     budget = SUITES.get("toy")().budget(get_budget("smoke"))
     assert len(recs) >= 2
     assert recs[0]["env_steps"] == 0 and recs[0]["iteration"] == 0 and recs[0]["grad_steps"] == 0
     assert recs[-1]["env_steps"] >= budget.env_steps
     # no method's scored evaluation is past the budget by more than one vector step
-    cfg = METHODS.get(method).Config(**result["meta"]["config"])
+    cfg = METHODS.get(method).Config(**result.meta["config"])
     act_steps = SUITES.get("toy")().spec(task).act_steps
     assert recs[-1]["env_steps"] <= budget.env_steps + METHODS.get(method).n_envs(cfg) * act_steps
     assert all(r["eval_sampler"] == METHODS.get(method).eval_sampler for r in recs)
@@ -66,8 +66,8 @@ def test_smoke_trial(method, task):
         assert all(math.isfinite(v) for v in r["metrics"].values())
     assert recs[-1]["metrics"], "train_iteration returned no metrics"
     spec = TrialSpec("toy", task, method, 0, "smoke")
-    assert result["meta"]["config_hash"] == config_hash(spec)
-    assert result["meta"]["device"] == "cpu"  # the device a trial's networks ran on is recorded
+    assert result.meta["config_hash"] == config_hash(spec)
+    assert result.meta["device"] == "cpu"  # the device a trial's networks ran on is recorded
 
 
 @pytest.mark.parametrize("task", [LONGEST_TOY_TASK])
@@ -78,11 +78,11 @@ def test_trial_deterministic(method, task, tmp_path, monkeypatch):
     second = _smoke(method, task)
     monkeypatch.setenv("DIFFRL_BENCH_CACHE", str(tmp_path))
     first = run_trial(TrialSpec("toy", task, method, 0, "smoke"))
-    assert first["status"] == "ok", first["error"]
+    assert first.ok, first.error
     assert any((tmp_path / "policies").rglob("*.pt")), "the fresh run should have written a checkpoint"
-    assert second["status"] == "ok", second["error"]
-    assert check.untimed(first["records"]) == check.untimed(second["records"])
-    assert first["meta"] == second["meta"]
+    assert second.ok, second.error
+    assert check.untimed(first.records) == check.untimed(second.records)
+    assert first.meta == second.meta
 
 
 @pytest.mark.parametrize("task", TOY_TASKS)
@@ -129,7 +129,7 @@ def test_suite_smoke_trial(suite_name):
     method = "gaussian_ppo" if "gaussian_ppo" in METHOD_NAMES else METHOD_NAMES[0]
     task = suite.default_tasks[0]
     result = _smoke(method, task) if suite_name == "toy" else run_trial(TrialSpec(suite_name, task, method, 0, "smoke"))
-    assert result["status"] == "ok", result["error"]
+    assert result.ok, result.error
 
 
 @pytest.mark.parametrize("suite_name", SUITE_NAMES)

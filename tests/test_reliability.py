@@ -168,7 +168,7 @@ def test_nan_and_crashing_trials_are_isolated(faulty_plugins, tmp_path):
     grid = build_grid("toy", ["bandit"], ["gaussian_ppo", "nan_ppo"], 1, "smoke", {})
     grid += build_grid("toy_crash", ["bandit"], ["gaussian_ppo"], 1, "smoke", {})
     summary = run_sweep(grid, tmp_path, "ray", workers=2, log=logs.append)
-    assert {k: summary[k] for k in ("total", "ran", "failed")} == {"total": 3, "ran": 3, "failed": 2}
+    assert (summary.total, summary.ran, summary.failed) == (3, 3, 2)
     df = res.load(tmp_path)
     by = {(r.suite, r.method): r for r in df.groupby(["suite", "method"]).head(1).itertuples()}
     assert by[("toy", "gaussian_ppo")].status == "ok"
@@ -181,7 +181,7 @@ def test_nan_and_crashing_trials_are_isolated(faulty_plugins, tmp_path):
 def test_a_trial_over_its_memory_limit_is_a_failed_row_and_the_sweep_goes_on(faulty_plugins, tmp_path):
     grid = build_grid("toy", ["bandit"], ["hungry_ppo", "gaussian_ppo"], 1, "smoke", {}, memory_mb=2000)
     summary = run_sweep(grid, tmp_path, "ray", workers=2, log=lambda s: None)
-    assert {k: summary[k] for k in ("total", "ran", "failed")} == {"total": 2, "ran": 2, "failed": 1}
+    assert (summary.total, summary.ran, summary.failed) == (2, 2, 1)
     df = res.load(tmp_path)
     hungry, ok = df[df.method == "hungry_ppo"].iloc[0], df[df.method == "gaussian_ppo"]
     assert hungry.status == "failed" and hungry.attempts == 1
@@ -298,7 +298,7 @@ def test_lost_ray_node_mid_sweep_gives_identical_results(tmp_path):
             summary = run_sweep(grid, out, "ray", log=logs.append)
             stop.set()
             t.join()
-            assert summary["failed"] == 0, logs
+            assert summary.failed == 0, logs
             df = res.load(out)
             assert df["attempts"].max() <= 3
             pd.testing.assert_frame_equal(_table(out), _table(tmp_path / "serial"))
@@ -332,7 +332,7 @@ def test_a_signal_while_ray_starts_stops_the_sweep_before_any_trial(tmp_path, mo
     monkeypatch.setattr(ray, "init", init_catching_the_interrupt)
     grid = build_grid("toy", ["bandit"], ["gaussian_ppo"], 1, "smoke", {})
     summary = run_sweep(grid, tmp_path, "ray", workers=1, log=lambda s: None)
-    assert summary["stopped_by"] == signal.SIGINT and summary["ran"] == 0 and summary["not_run"] == 1, summary
+    assert summary.stopped_by == signal.SIGINT and summary.ran == 0 and summary.not_run == 1, summary
     assert not (tmp_path / res.RESULTS_FILE).exists()
     assert signal.getsignal(signal.SIGINT) == handler_before  # the sweep's handler is gone (CI may start with SIG_IGN)
 

@@ -249,11 +249,11 @@ def test_headline_lists_each_sampler_once():
 
     def group(label, sampler):
         g = SimpleNamespace(methods=["m"], label=label, seeds={"m": [0, 1]})
-        return {"group": g, "compute": {"m": {"eval_sampler": sampler}}, "aggregates": {"m": {"iqm": (1.0, 0.5, 2.0)}},
-                "ranks": {"m": "1"}}
+        return SimpleNamespace(group=g, compute={"m": {"eval_sampler": sampler}},
+                               aggregates={"m": {"iqm": (1.0, 0.5, 2.0)}}, ranks={"m": "1"})
 
-    head, rows = headline_table({"groups": [group("all / quick", "ddpm, ode"), group("a / quick", "ode"),
-                                            group("b / quick", "ddpm")]})
+    head, rows = headline_table(SimpleNamespace(groups=[group("all / quick", "ddpm, ode"), group("a / quick", "ode"),
+                                                        group("b / quick", "ddpm")]))
     assert head == ["method", "eval sampler", "all / quick", "a / quick", "b / quick"]
     assert rows[0][:2] == ["m", "ddpm, ode"]
 
@@ -261,15 +261,15 @@ def test_headline_lists_each_sampler_once():
 def test_compute_beside_a_rank_counts_only_the_ranked_runs():
     df = _toy_table()
     result = analyze(df, reps=REPS, seed=0)
-    g = next(r for r in result["groups"] if r["group"].suite == "synth")
+    g = next(r for r in result.groups if r.group.suite == "synth")
     final, _ = final_rows(df)
     final = final[(final["suite"] == "synth") & final["normalized_score"].notna()]
     for m in ("method01", "method02"):  # each has a seed that did not finish on every task (dropped)
         rows = final[final["method"] == m]
-        ranked = rows[rows["seed"].astype(int).isin(g["group"].seeds[m])]
+        ranked = rows[rows["seed"].astype(int).isin(g.group.seeds[m])]
         assert len(ranked) < len(rows)
         for k in ("wall_s", "grad_steps", "nfe"):
             want = ranked.groupby("task")[k].mean().mean()
-            assert g["compute"][m][k] == pytest.approx(want, rel=1e-12), (m, k)
+            assert g.compute[m][k] == pytest.approx(want, rel=1e-12), (m, k)
         everything = rows.groupby("task")["wall_s"].mean().mean()
-        assert g["compute"][m]["wall_s"] != pytest.approx(everything, rel=1e-9)
+        assert g.compute[m]["wall_s"] != pytest.approx(everything, rel=1e-9)

@@ -131,8 +131,8 @@ def test_demos_are_deterministic(name):
 def test_smoke_trial_end_to_end(name):
     _suite(name)
     result = run_trial(TrialSpec(name, CASES[name], "gaussian_ppo", 0, "smoke"))
-    assert result["status"] == "ok", result["error"]
-    records = result["records"]
+    assert result.ok, result.error
+    records = result.records
     assert len(records) >= 2 and records[-1]["env_steps"] > 0
     for r in records:
         assert np.isfinite(r["normalized_score"]) and 0.0 <= r["success_rate"] <= 1.0
