@@ -260,11 +260,9 @@ def analyze(df: pd.DataFrame, reps: int, seed: int) -> Analysis:
         per_task = pd.DataFrame(per_task)
         compute = {m: run_compute(v, grp.seeds.get(m)) | {"eval_sampler": samplers(v)}
                    for m, v in fin.groupby("method", sort=True)}
-        out["groups"].append({"group": grp, "aggregates": agg, "pretrained": start_agg, "improvement": gain_agg,
-                              "poi": poi, "taus": taus, "profiles": prof,
-                              "efficiency": eff, "per_task": per_task, "task_curves": task_curves,
-                              "ranks": _ranks(agg, grp.seeds), "compute": compute})
-    out["groups"].sort(key=lambda r: (r.group.suite != ALL_SUITES, r.group.suite, r.group.budget))
+        out.groups.append(GroupResult(grp, agg, start_agg, gain_agg, poi, taus, prof, eff, per_task, task_curves,
+                                      _ranks(agg, grp.seeds), compute))
+    out.groups.sort(key=lambda r: (r.group.suite != ALL_SUITES, r.group.suite, r.group.budget))
     return out
 
 
@@ -304,7 +302,7 @@ def long_rows(result: Analysis) -> list[dict]:
             for name, (p, lo, hi) in metrics.items():
                 add(g, "aggregate", name, p, lo, hi, m, n_runs=len(g.seeds[m]), n_tasks=len(g.tasks))
             for section in ("pretrained", "improvement"):
-                p, lo, hi = r[section][m]["iqm"]
+                p, lo, hi = getattr(r, section)[m]["iqm"]
                 add(g, f"aggregate_{section}", "iqm", p, lo, hi, m, n_runs=len(g.seeds[m]), n_tasks=len(g.tasks))
         for (a, b), (p, lo, hi) in sorted(r.poi.items()):
             add(g, "probability_of_improvement", "P(method > versus)", p, lo, hi, a, b,
