@@ -3,6 +3,10 @@
 __version__ = "0.1.0"
 RESULTS_SCHEMA_VERSION = 2  # 2: eval_sampler, eval_env_steps, eval_s, resume_exact
 
+from bench import numerics as _numerics  # noqa: E402 - before anything loads torch
+
+_numerics.pin()
+
 
 # The public API: `from bench import Method, register_method, ...`. Resolved on first use, so that
 # `import bench` stays light and the contracts' modules can import from bench themselves.

@@ -7,6 +7,7 @@ Cache layout (outside the repository, see bench.data.cache_dir):
 from __future__ import annotations
 
 import copy
+import hashlib
 import math
 import os
 import time
@@ -179,7 +180,19 @@ def pretrain(suite, task: str, spec, family: str, settings: PolicySettings, step
         os.replace(tmp, p)
 
     info = dict(load_or_build(path, load, build, what))
+    info["weights_sha256"] = weights_sha256(policy)  # what a start depends on, told apart across machines
     return policy, normalizer, info, (built[0] if built else 0.0)
+
+
+def weights_sha256(net: torch.nn.Module) -> str:
+    """SHA-256 of a network's parameters and buffers (names, shapes, dtypes and bytes, in state-dict
+    order): equal for bit-identical weights whatever file format holds them."""
+    h = hashlib.sha256()
+    for name, t in net.state_dict().items():
+        t = t.detach().cpu().contiguous()
+        h.update(f"{name}:{tuple(t.shape)}:{t.dtype};".encode())
+        h.update(t.view(torch.uint8).numpy().tobytes() if t.numel() else b"")
+    return h.hexdigest()
 
 
 def _fit(policy, normalizer, episodes, spec, cfg: PretrainConfig, steps: int, seed: int, what: str = "") -> dict:

@@ -22,6 +22,7 @@ from bench.evaluation import Evaluator
 from bench.export import EvalParts, policy_blob, save_blob
 from bench.memory import memory_limit
 from bench.method import EVAL_SAMPLER, TrialContext
+from bench.numerics import cpu_model, fingerprint
 from bench.overrides import config_hash, resolve_trial  # noqa: F401 (config_hash: re-exported)
 from bench.pretrain import build_policy, pretrain
 from bench.results import trial_id
@@ -46,7 +47,8 @@ def versions() -> dict[str, str]:
 def run_trial(spec: TrialSpec, git_rev: str = "") -> TrialResult:
     """Run a trial; never raises: a failure is a result with status "failed" and its traceback."""
     t0 = time.perf_counter()
-    meta = {"versions": versions(), "git_rev": git_rev, "hardware": f"{platform.machine()} {spec.threads} thread(s)"}
+    meta = {"versions": versions(), "git_rev": git_rev, "numerics": fingerprint(),
+            "hardware": f"{platform.machine()} {cpu_model() or 'CPU'} {spec.threads} thread(s)"}
     try:
         meta["device"] = resolve_device(spec.device)
         with memory_limit(spec.memory_mb):

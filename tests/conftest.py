@@ -28,7 +28,8 @@ def bench_cache(tmp_path_factory):
 # marked slow, under 2 minutes on 2 cores: the numerics of every method's pieces, configs, statistics and the
 # docs. The whole suite (CI) runs everything.
 FAST_MODULES = {"test_advantage", "test_stats", "test_config", "test_imports", "test_docs", "test_reference_defaults",
-                "test_diffusion", "test_flow", "test_dlpo_ncdpo", "test_grpo_family", "test_leaderboard_tables"}
+                "test_diffusion", "test_flow", "test_dlpo_ncdpo", "test_grpo_family", "test_leaderboard_tables",
+                "test_numerics"}
 
 
 def pytest_collection_modifyitems(config, items):

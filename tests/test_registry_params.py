@@ -8,7 +8,7 @@ import math
 import pytest
 import torch
 
-from bench import check
+from bench import check, numerics
 from bench.config import get_budget
 from bench.errors import UserError
 from bench.overrides import config_hash
@@ -68,6 +68,10 @@ def test_smoke_trial(method, task):
     spec = TrialSpec("toy", task, method, 0, "smoke")
     assert result.meta["config_hash"] == config_hash(spec)
     assert result.meta["device"] == "cpu"  # the device a trial's networks ran on is recorded
+    # what the numbers depend on beyond the config: the machine, the kernels' paths, the start's weights
+    assert result.meta["numerics"] == numerics.fingerprint()
+    if result.meta["pretrain"].get("init") != "scratch":
+        assert len(result.meta["pretrain"]["weights_sha256"]) == 64
 
 
 @pytest.mark.parametrize("task", [LONGEST_TOY_TASK])

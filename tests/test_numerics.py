@@ -1,0 +1,53 @@
+"""The kernels' code paths are pinned before torch loads, and every trial records what its numbers
+depend on: the machine, those paths and the pretrained weights' SHA-256."""
+
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+import torch
+
+from bench import numerics
+from bench.pretrain import weights_sha256
+
+PROBE = ("import os, json, bench, torch; print(json.dumps({**{k: os.environ.get(k) for k in bench.numerics.PINNED}, "
+         "'capability': torch.backends.cpu.get_cpu_capability()}))")
+
+
+def _probe(**env) -> dict:
+    base = {k: v for k, v in os.environ.items() if k not in numerics.PINNED and k != numerics.NATIVE}
+    out = subprocess.run([sys.executable, "-c", PROBE], env={**base, **env}, capture_output=True, text=True,
+                         check=True)
+    return json.loads(out.stdout)
+
+
+@pytest.mark.skipif(not numerics._has_avx2(), reason="the pinned paths need an x86-64 CPU with AVX2")
+def test_import_bench_pins_the_kernels_before_torch_loads():
+    got = _probe()
+    assert {k: got[k] for k in numerics.PINNED} == numerics.PINNED
+    assert got["capability"] == "AVX2"  # torch read the pin: ATen's dispatch follows it
+
+
+def test_a_users_own_setting_and_the_opt_out_are_kept():
+    assert _probe(MKL_CBWR="COMPATIBLE")["MKL_CBWR"] == "COMPATIBLE"
+    got = _probe(**{numerics.NATIVE: "1"})
+    assert all(got[k] is None for k in numerics.PINNED)
+
+
+def test_fingerprint_names_the_machine_and_the_paths():
+    fp = numerics.fingerprint()
+    assert set(numerics.PINNED) <= set(fp) and fp["torch_build"] == torch.__version__
+    assert fp["torch_cpu_capability"] == str(torch.backends.cpu.get_cpu_capability())
+
+
+def test_weights_sha256_tells_weights_apart_bit_for_bit():
+    torch.manual_seed(0)
+    a = torch.nn.Linear(4, 3)
+    b = torch.nn.Linear(4, 3)
+    b.load_state_dict(a.state_dict())
+    assert weights_sha256(a) == weights_sha256(b)
+    with torch.no_grad():
+        b.weight[0, 0] = torch.nextafter(b.weight[0, 0], torch.tensor(1.0))  # one bit of one weight
+    assert weights_sha256(a) != weights_sha256(b)
