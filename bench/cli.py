@@ -299,16 +299,15 @@ def cmd_eval(args) -> int:
     run = official_evaluate_policy if args.protocol == "official" else evaluate_policy
     out = run(args.policy, args.suite, args.task, episodes, seed)
     if args.video:
-        import numpy as np
 
+        from bench.evaluation import eval_state_ids
         from bench.export import load_policy
         from bench.registry import SUITES
-        from bench.seeding import derive_seed
         from bench.video import record
 
         k = _positive_int(args.video_episodes, "--video-episodes")
         suite = SUITES.get(out["suite"])()
-        ids = derive_seed(suite.name, out["task"], "eval") + np.arange(k)  # the first evaluation states
+        ids = eval_state_ids(suite.name, out["task"], k)  # the first evaluation states
         made = record(load_policy(args.policy), suite, out["task"], ids, Path(args.video), out["seed"])
         out["videos"] = [{"path": str(p), "frames": n} for p, n in made]
     if args.json:

@@ -13,7 +13,13 @@ import torch
 from bench.data import Normalizer
 from bench.rollout import evaluate
 from bench.seeding import derive_seed
-from bench.suite import wrap_env
+from bench.suite import EVAL_STATE_BASE, wrap_env
+
+
+def eval_state_ids(suite_name: str, task: str, episodes: int) -> np.ndarray:
+    """(episodes,) the state ids every evaluation of (suite, task) starts from, at EVAL_STATE_BASE and
+    above: disjoint from every id training, group rollouts and demonstrations draw."""
+    return EVAL_STATE_BASE + derive_seed(suite_name, task, "eval") + np.arange(episodes, dtype=np.int64)
 
 
 class Evaluator:
@@ -22,8 +28,8 @@ class Evaluator:
 
     def __init__(self, suite, task: str, env_spec, episodes: int, seed: int):
         n_envs = min(episodes, suite.max_eval_envs)
-        self.env = wrap_env(suite.make_env(task, n_envs, derive_seed(suite.name, task, "eval-env")), env_spec)
-        self.state_ids = derive_seed(suite.name, task, "eval") + np.arange(episodes)
+        self.env = wrap_env(suite.make_eval_env(task, n_envs, derive_seed(suite.name, task, "eval-env")), env_spec)
+        self.state_ids = eval_state_ids(suite.name, task, episodes)
         self.noise_seed = derive_seed(suite.name, task, seed, "eval-noise")
         self.generator = torch.Generator()
         self.end_on_success = env_spec.score == "success"

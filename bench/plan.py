@@ -40,7 +40,9 @@ def trial_plan(spec: TrialSpec) -> dict[str, Any]:
             "budget": spec.budget, "iterations": iterations,
             "iterations_are_lower_bound": method_cls.needs_group_resets,
             "env_steps_per_iteration": per_iteration, "env_steps": budget.env_steps, "eval_every": budget.eval_every,
-            "eval_points": points, "eval_episodes": budget.eval_episodes}
+            "eval_points": points, "eval_episodes": budget.eval_episodes,
+            "demo_episodes": None if p.from_scratch else budget.demo_episodes,
+            "bc_steps": None if p.from_scratch else budget.pretrain_steps}
 
 
 @dataclass
@@ -96,7 +98,8 @@ def pending_pretraining(grid: list[TrialSpec], costs: MeasuredCosts) -> list[dic
             continue
         seen.add(key)
         out.append({"suite": spec.suite, "task": spec.task, "seed": spec.seed, "family": family, "cache_key": key,
-                    "path": str(path), "estimated_s": costs.pretrain_s.get((suite.name, family))})
+                    "demo_episodes": args[6], "bc_steps": args[5], "path": str(path),
+                    "estimated_s": costs.pretrain_s.get((suite.name, family))})
     return out
 
 

@@ -247,6 +247,12 @@ class GymChunkVecEnv(ChunkVecEnv):
             env.close()
 
 
+# State ids: training resets, demonstrations and group states draw their ids below EVAL_STATE_BASE;
+# the harness evaluates from ids at EVAL_STATE_BASE and above, so that no evaluation episode starts
+# where a training or demonstration episode did.
+EVAL_STATE_BASE = 2**32
+
+
 class Suite(ABC):
     """Subclass, decorate with `@register_suite("name")`, and fill in the class attributes."""
 
@@ -276,7 +282,14 @@ class Suite(ABC):
     def spec(self, task: str) -> EnvSpec: ...
 
     @abstractmethod
-    def make_env(self, task: str, n_envs: int, seed: int) -> ChunkVecEnv: ...
+    def make_env(self, task: str, n_envs: int, seed: int) -> ChunkVecEnv:
+        """The training env: `n_envs` envs whose fresh resets draw state ids below EVAL_STATE_BASE."""
+
+    def make_eval_env(self, task: str, n_envs: int, seed: int) -> ChunkVecEnv:
+        """The env the harness evaluates on, reset only to ids >= EVAL_STATE_BASE. A suite whose
+        states come from a finite set (Meta-World's goals) returns an env on a held-out set here;
+        by default, the training env (its ids alone keep evaluation states apart)."""
+        return self.make_env(task, n_envs, seed)
 
     @abstractmethod
     def demos(self, task: str, n_episodes: int, seed: int) -> list[Episode]:

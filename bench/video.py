@@ -72,7 +72,7 @@ def record(policy, suite, task: str, state_ids: np.ndarray, out_dir: Path, seed:
     from bench.suite import ObsHistory, wrap_env
 
     out_dir.mkdir(parents=True, exist_ok=True)
-    env = wrap_env(suite.make_env(task, 1, derive_seed(suite.name, task, "video-env")), policy.env_spec)
+    env = wrap_env(suite.make_eval_env(task, 1, derive_seed(suite.name, task, "video-env")), policy.env_spec)
     base = env.env if isinstance(env, ObsHistory) else env
     if not hasattr(base, "envs"):
         raise UserError(f"suite {suite.name!r} does not expose its simulators; no video")

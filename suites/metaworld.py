@@ -1,13 +1,14 @@
 """`metaworld`: the 50 Meta-World v3 single tasks (MT1); default tasks pick-place-v3 and push-v3.
 
 - Observation 39 (goal observable), action 4 in [-1, 1], 500-step episodes.
-- Initial states: state id k -> train task k % 50 of `metaworld.MT1(name, seed=0)`, set with task
-  sampling on reset switched off (bitwise identical across envs and processes). Fresh resets draw
-  ids from the vector env's RNG, so every episode starts in one of the benchmark's 50 MT1 states.
+- Initial states: state id k -> task k % 50 of `metaworld.ML1(name, seed=0)`, set with task sampling
+  on reset switched off (bitwise identical across envs and processes). Training, group rollouts and
+  demonstrations use its 50 train tasks (MT1's); every evaluation its 50 test tasks, whose object and
+  goal placements no training episode sees (held-out goals).
 - Success: info["success"] at any step; episodes never terminate, they are truncated at 500.
 - Demos: the scripted `metaworld.policies` expert with N(0, 0.3^2) action noise, clipped to [-1, 1],
   from seeded states. A demo ends 10 steps after its first success (or at 500 steps): later steps
-  only hover and would dominate the data. 10 demos per task under every budget keep BC imperfect.
+  only hover and would dominate the data. 100 demos per task at `quick`, the budget's own above it.
 """
 
 from __future__ import annotations
@@ -47,17 +48,27 @@ MT10 = ("reach-v3", "push-v3", "pick-place-v3", "door-open-v3", "drawer-open-v3"
 HORIZON = 500
 NOISE_STD = 0.3
 SUCCESS_TAIL = 10  # demo steps kept after the first success
-# The demos cover only the 50 MT1 states, and zero-mean noise averages out in BC: with 200 demos BC
-# succeeds on 100% of 8 MT10 tasks; with 10 it is imperfect (push 50%, pick-place 25%).
-DEMOS_PER_TASK = 10
+# Demonstrations per task: 100 at `quick` (the least a converged start needs; DPPO pretrains on
+# 100-300), the budget's own above it, 10 at `smoke` (a test of the machinery only).
+QUICK_DEMOS, SMOKE_DEMOS = 100, 10
 
 
 @cache
 def _train_tasks(name: str) -> tuple:
-    """The 50 fixed MT1 tasks (object and goal placements) for `name`; built once per process."""
+    """The 50 fixed training tasks (object and goal placements) of ML1(`name`, seed=0), which are
+    MT1(`name`, seed=0)'s; built once per process."""
     import metaworld
 
     return tuple(metaworld.MT1(name, seed=0).train_tasks)
+
+
+@cache
+def _test_tasks(name: str) -> tuple:
+    """ML1(`name`, seed=0)'s 50 test tasks: placements drawn apart from the training ones, held out
+    for evaluation (no demonstration or training episode starts from them)."""
+    import metaworld
+
+    return tuple(metaworld.ML1(name, seed=0).test_tasks)
 
 
 def reset_to(env, tasks: tuple, state_id: int) -> np.ndarray:
@@ -124,8 +135,8 @@ class MetaWorldSuite(Suite):
     default_tasks = ("pick-place-v3", "push-v3")
     task_groups = {"MT10": MT10}
     preset_family = "manipulation"
-    eval_rule = ("one 500-step episode per fixed state id (MT1 train task id % 50); "
-                 "success = info['success'] at any step")
+    eval_rule = ("one 500-step episode per fixed state id (ML1 test task id % 50: goals held out from "
+                 "training and demonstrations); success = info['success'] at any step")
     max_eval_envs = 10
     video_camera = ("corner2", True)  # Meta-World's cameras render upside down
     requires = (("metaworld", "diffrl-bench[metaworld]"),)
@@ -139,27 +150,30 @@ class MetaWorldSuite(Suite):
     # 500-step episodes; evaluations are one episode per goal (a multiple of 50 states, ids % 50 cover
     # every goal once); a group iteration of 4 x 4 episodes is 8k env steps
     budget_overrides = {
-        "quick": {"env_steps": 80_000, "eval_every": 40_000, "eval_episodes": 50,
+        "quick": {"env_steps": 80_000, "eval_every": 40_000, "eval_episodes": 50, "demo_episodes": QUICK_DEMOS,
                   "rollout": {"n_envs": 16, "n_steps": 32, "n_groups": 4, "group_size": 4}},
         "standard": {"eval_episodes": 100,
                      "rollout": {"n_envs": 40, "n_steps": 100, "n_groups": 4, "group_size": 8}},
     }
 
     def budget(self, budget: Budget) -> Budget:
-        # DEMOS_PER_TASK demos under every budget; smoke also evaluates one batch of 10 envs only.
-        budget = replace(super().budget(budget), demo_episodes=DEMOS_PER_TASK)
-        return replace(budget, eval_episodes=10) if budget.name == "smoke" else budget
+        budget = super().budget(budget)  # smoke: SMOKE_DEMOS demos, one batch of 10 evaluation envs
+        return replace(budget, eval_episodes=10, demo_episodes=SMOKE_DEMOS) if budget.name == "smoke" else budget
 
     def speedups(self):
         return {"vectorized contact scan": use_fast_contacts}
 
-    def make_env(self, task, n_envs, seed):
+    def make_env(self, task, n_envs, seed, tasks: tuple | None = None):
         self.check_available()
         seeds = np.random.default_rng(seed).integers(0, 2**31 - 1, n_envs)
         envs = [_make(task, int(s)) for s in seeds]
-        tasks = _train_tasks(task)
+        tasks = tasks or _train_tasks(task)
         return GymChunkVecEnv(envs, self.spec(task), seed, lambda env, s: reset_to(env, tasks, s),
                               snapshot_fn=gym_mujoco_snapshot, restore_fn=restore)
+
+    def make_eval_env(self, task, n_envs, seed):
+        self.check_available()
+        return self.make_env(task, n_envs, seed, _test_tasks(task))
 
     def official_evaluation(self, task, agent, episodes, seed):
         """`metaworld.evaluation.evaluation` on an MT1 vector env of one env with pseudorandom task

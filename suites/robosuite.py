@@ -42,9 +42,10 @@ TASKS = {"Lift": (60, 100), "Stack": (73, 200), "PickPlaceCan": (64, 200)}
 BUILD_SEED = 0  # constructor seed of every env (fixes model-load randomness such as Lift's cube size)
 NOISE_STD = 0.2  # 1 = 5 cm: with 0.3 the expert misses grasps (Lift ~85%, PickPlaceCan ~40%)
 SUCCESS_TAIL = 5
-# Scripted demos are clean: BC (3000 steps) succeeds ~100% with 200 of them; with 10: Lift 31%,
-# PickPlaceCan 62%, Stack 6%; with 20: 56%, 75%, 25%; with 30: 81%, 100%, 44%. Smoke uses 10, the rest 20.
-DEMOS_PER_TASK = 20
+# Demonstrations per task: 100 at `quick` (the least a converged start needs; DPPO pretrains on
+# 100-300), the budget's own above it, 10 at `smoke`. (Measured with early-stopped BC: 10 scripted
+# demos gave Lift 31%, PickPlaceCan 62%, Stack 6%; 200 gave ~100%.)
+QUICK_DEMOS, SMOKE_DEMOS = 100, 10
 GAIN, ROT_GAIN = 20.0, 2.0  # proportional gains: position error (m) -> action, axis-angle (rad) -> action
 # Snapshots walk robosuite's own objects, not its MuJoCo bindings (saved through mj_state instead).
 _WALK_INCLUDE, _WALK_EXCLUDE = ("robosuite.", "suites.robosuite"), ("robosuite.utils.binding_utils",)
@@ -185,17 +186,19 @@ class RobosuiteSuite(Suite):
 
     # 100/200-step episodes: a group iteration of 4 x 4 episodes is at most 3.2k env steps
     budget_overrides = {
-        "quick": {"eval_episodes": 32, "rollout": {"n_envs": 16, "n_steps": 32, "n_groups": 4, "group_size": 4}},
+        "quick": {"eval_episodes": 32, "demo_episodes": QUICK_DEMOS,
+                  "rollout": {"n_envs": 16, "n_steps": 32, "n_groups": 4, "group_size": 4}},
         "standard": {"eval_episodes": 50,
                      "rollout": {"n_envs": 40, "n_steps": 100, "n_groups": 8, "group_size": 8}},
     }
 
     def budget(self, budget: Budget) -> Budget:
         if budget.name != "smoke":
-            return replace(super().budget(budget), demo_episodes=DEMOS_PER_TASK)
+            return super().budget(budget)
         # Few envs (each costs a model compile) and one iteration of 4 envs x 16 chunks.
         rollout = {**budget.rollout, "n_envs": 4, "n_steps": 16, "n_groups": 2, "group_size": 2}
-        return replace(budget, env_steps=256, eval_every=256, eval_episodes=4, demo_episodes=10, rollout=rollout)
+        return replace(budget, env_steps=256, eval_every=256, eval_episodes=4, demo_episodes=SMOKE_DEMOS,
+                       rollout=rollout)
 
     def make_env(self, task, n_envs, seed):
         self.check_available()

@@ -273,6 +273,20 @@ def test_dry_run_plans_enough_iterations_on_every_suite(suite_name, capfd, tmp_p
     assert not (tmp_path / "r").exists()
 
 
+@pytest.mark.parametrize("suite_name", ["metaworld", "robosuite"])
+def test_manipulation_trains_on_at_least_100_demonstrations_from_quick_up(suite_name, capfd, tmp_path):
+    """The plan states each trial's demonstrations: >= 100 per task at quick and above (10 at smoke)."""
+    for budget, least in (("smoke", 10), ("quick", 100), ("standard", 100), ("paper", 100)):
+        rc, out, err = cli(capfd, "run", "--suite", suite_name, "--methods", "grpo,gaussian_ppo", "--seeds", "1",
+                           "--budget", budget, "--results", tmp_path / "r", "--dry-run", "--json")
+        assert rc == 0, err
+        plan = json.loads(out)
+        for t in plan["trials"]:
+            assert t["demo_episodes"] >= least and t["bc_steps"] > 0, (budget, t)
+            assert (t["demo_episodes"] == 10) == (budget == "smoke")
+        assert all(p["demo_episodes"] >= least for p in plan["pretraining"])
+
+
 def test_custom_budget_is_typed_validated_recorded_and_hashed(capfd, tmp_path):
     base = ["run", "--suite", "toy", "--tasks", "bandit", "--methods", "dppo", "--seeds", "1", "--budget", "smoke",
             "--results", tmp_path / "r"]

@@ -128,6 +128,39 @@ def test_demos_are_deterministic(name):
 
 
 @pytest.mark.parametrize("name", list(CASES))
+def test_evaluation_states_are_disjoint_from_training_and_demonstration_states(name):
+    """Every evaluation starts where no demonstration or training episode did: the ids the harness
+    evaluates from lie above every id training draws, and no evaluation initial observation is one of
+    the demonstrations' or of the training env's (Meta-World: no held-out goal is a training goal)."""
+    from bench.evaluation import Evaluator, eval_state_ids
+    from bench.pretrain import get_demos
+    from bench.suite import EVAL_STATE_BASE
+
+    suite, task = _suite(name), CASES[name]
+    spec = suite.spec(task)
+    ids = eval_state_ids(name, task, 20)
+    assert ids.min() >= EVAL_STATE_BASE
+    demos, _ = get_demos(suite, task, 10)
+    train_env = suite.make_env(task, 1, seed=3)
+    ev = Evaluator(suite, task, spec, 20, seed=0)
+    ev.close()
+    assert np.array_equal(ev.state_ids, ids)
+    eval_env = suite.make_eval_env(task, 1, seed=4)  # the env the Evaluator evaluates on
+    try:
+        train_starts = [train_env.reset(np.array([k]))[0] for k in range(50)] + [ep.observations[0] for ep in demos]
+        fresh = train_env.reset()[0]  # a fresh reset draws its own id below EVAL_STATE_BASE
+        eval_starts = [eval_env.reset(np.array([k]))[0] for k in ids]
+    finally:
+        train_env.close(), eval_env.close()
+    train = np.stack(train_starts + [fresh])
+    for obs in eval_starts:
+        assert np.abs(train - obs).max(axis=1).min() > 1e-6  # not one training state
+    if name == "metaworld":  # the goal (observation 36:39) of every evaluation is a held-out one
+        train_goals, eval_goals = np.round(train[:, 36:39], 6), np.round(np.stack(eval_starts)[:, 36:39], 6)
+        assert not {tuple(g) for g in train_goals} & {tuple(g) for g in eval_goals}
+
+
+@pytest.mark.parametrize("name", list(CASES))
 def test_smoke_trial_end_to_end(name):
     _suite(name)
     result = run_trial(TrialSpec(name, CASES[name], "gaussian_ppo", 0, "smoke"))
