@@ -1,15 +1,21 @@
-"""The CPU code paths torch's kernels take, pinned so that the same command gives the same bits on
-other x86 machines, and a record of them for every trial.
+"""The CPU code paths torch's kernels take, pinned where that makes other machines give the same bits,
+and a record of them for every trial.
 
-torch picks its kernels by the CPU it finds: ATen's vectorized ops by instruction set (AVX-512 or
-AVX2), MKL's matrix products by processor (MKL runs other code on Intel than on AMD), oneDNN's
-convolutions by instruction set. Each choice changes results in the last bits, and behaviour cloning
-and fine-tuning amplify them: a checkpoint rebuilt on another machine scored 2 points apart. `pin()`
-fixes all three to their AVX2 paths, which every x86-64 CPU since 2013 has, before torch loads. On
-this project's AMD EPYC (AVX-512) machine the pinned paths give the same bits as the unpinned ones
-for every kernel the policies use (docs/reference/reliability.md), so pinning changed no result.
-Set DIFFRL_BENCH_NATIVE_KERNELS=1 to let torch choose (faster on some CPUs; results then depend on the
-machine). A variable already set in the environment is kept."""
+torch picks its kernels by the CPU it finds: ATen's vectorized ops by instruction set (AVX-512 or AVX2),
+oneDNN's convolutions by instruction set, MKL's matrix products by processor. Each choice changes
+results in the last bits, and behaviour cloning and fine-tuning amplify them (a checkpoint rebuilt on
+another machine scored 2 points apart). `pin()`, run when `bench` is imported, before torch loads:
+- ATen and oneDNN run their AVX2 kernels, which every x86-64 CPU since 2013 has, whatever the vendor;
+- MKL runs its reproducible AVX2 branch (MKL_CBWR=AVX2): the same results on every Intel CPU with AVX2.
+  On other vendors' CPUs MKL takes its automatic reproducible branch instead (its documentation says
+  so), so an AMD and an Intel machine can still differ in the last bits of a matrix product;
+  MKL_CBWR=COMPATIBLE would make them agree but ran behaviour cloning 2-3x slower here.
+Measured on this project's AMD EPYC (AVX-512) machine (docs/reference/reliability.md): the ATen pin
+left every result bit-identical, the MKL one changed the critic methods' trials (DPPO, FPO, NCDPO,
+ReinFlow) in the last bits, the oneDNN one changes the U-Net denoiser's convolutions. Every trial
+records `fingerprint()` and its start's weights SHA-256, so runs that differ can be told apart.
+Set DIFFRL_BENCH_NATIVE_KERNELS=1 to let torch choose; a variable already set in the environment is
+kept."""
 
 from __future__ import annotations
 

@@ -11,9 +11,10 @@ import hashlib
 import math
 import os
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
-from typing import Any, ClassVar
+from typing import Any, ClassVar, Literal
 
 import numpy as np
 import torch
@@ -29,19 +30,42 @@ from bench.seeding import derive_seed
 
 @dataclass(frozen=True)
 class PretrainConfig:
-    lr: float = 1e-3  # AdamW, cosine decay to lr_min
+    """Behaviour cloning: a fixed recipe, DPPO's pretraining values (docs/reference/pretraining.md).
+
+    The budget's `pretrain_steps` gradient steps are always run (no early stopping by default): a
+    held-out loss is the wrong signal for a policy's success. lr warms up linearly from lr_min over
+    warmup_steps, then stays (`constant`, so that the weights at step s of a longer run are the recipe
+    of s steps: the convergence curves' snapshots) or decays to lr_min at the last step (`cosine`,
+    DPPO's). The EMA copy is updated every ema_every steps from step ema_start on (a plain copy of the
+    weights before); the policy ends with the EMA weights."""
+
+    lr: float = 1e-3  # AdamW
     lr_min: float = 1e-4
+    lr_schedule: Literal["constant", "cosine"] = "constant"
+    warmup_steps: int = 100
     batch_size: int = 128
     weight_decay: float = 1e-6
     ema: float = 0.995
-    holdout: float = 0.1  # fraction of demo episodes kept out for early stopping and the held-out loss
-    # Early stopping: every check_every steps the EMA policy's held-out loss is measured (fixed noise);
-    # training stops after `patience` checks without a relative improvement of min_delta, keeping the
-    # best EMA weights. The budget's pretrain_steps is the cap (and the cosine schedule's length).
-    early_stopping: bool = True
+    ema_every: int = 10
+    ema_start: int = 2_000
+    holdout: float = 0.0  # fraction of demo episodes held out (for the held-out loss, and early stopping)
+    # Early stopping (off by default): every check_every steps the EMA policy's held-out loss is measured
+    # (fixed noise); training stops after `patience` checks without a relative improvement of min_delta,
+    # keeping the best EMA weights. pretrain_steps is then the cap.
+    early_stopping: bool = False
     check_every: int = 1000
     patience: int = 3
     min_delta: float = 0.01
+
+
+def bc_lr(cfg: PretrainConfig, step: int, steps: int) -> float:
+    """The learning rate of BC step `step` (0-based) of `steps`."""
+    if step < cfg.warmup_steps:
+        return cfg.lr_min + (cfg.lr - cfg.lr_min) * step / cfg.warmup_steps
+    if cfg.lr_schedule == "constant":
+        return cfg.lr
+    done = (step - cfg.warmup_steps) / max(steps - cfg.warmup_steps, 1)
+    return cfg.lr_min + 0.5 * (cfg.lr - cfg.lr_min) * (1 + math.cos(math.pi * done))
 
 
 @dataclass(frozen=True)
@@ -152,10 +176,7 @@ def pretrain(suite, task: str, spec, family: str, settings: PolicySettings, step
     policy is cached under its own key: its weights differ from the CPU fit's in the last bits)."""
     episodes, demo_key = get_demos(suite, task, n_demos)
     key, path = pretrained_entry(suite, task, spec, family, settings, steps, n_demos, seed, device)
-    with torch.random.fork_rng():  # initial weights depend on the pretraining seed only, never on the caller
-        torch.manual_seed(seed)
-        policy = build_policy(family, settings, spec)
-    normalizer = Normalizer.from_episodes(episodes).tile(spec.cond_steps)
+    policy, normalizer = initial_policy(episodes, spec, family, settings, seed)
 
     def load(p):  # tensors and plain data only (never unpickles objects); raises on a damaged file
         blob = torch.load(p, weights_only=True, map_location="cpu")
@@ -184,6 +205,25 @@ def pretrain(suite, task: str, spec, family: str, settings: PolicySettings, step
     return policy, normalizer, info, (built[0] if built else 0.0)
 
 
+def initial_policy(episodes, spec, family: str, settings: PolicySettings, seed: int):
+    """-> (the untrained policy, the demos' normalizer) behaviour cloning starts from."""
+    with torch.random.fork_rng():  # initial weights depend on the pretraining seed only, never on the caller
+        torch.manual_seed(seed)
+        policy = build_policy(family, settings, spec)
+    return policy, Normalizer.from_episodes(episodes).tile(spec.cond_steps)
+
+
+def bc_curve(suite, task: str, spec, family: str, settings: PolicySettings, steps: int, n_demos: int, seed: int,
+             every: int, score: Callable[[int, torch.nn.Module, Normalizer], None]) -> None:
+    """Behaviour cloning exactly as `pretrain` runs it with these arguments, `score(step, ema weights,
+    normalizer)` called every `every` steps; nothing is cached. With the constant learning rate after
+    warm-up, the weights at step s are those `pretrain` gives for s steps."""
+    episodes, _ = get_demos(suite, task, n_demos)
+    policy, normalizer = initial_policy(episodes, spec, family, settings, seed)
+    _fit(policy, normalizer, episodes, spec, settings.pretrain, steps, seed, f"{suite.name}/{task} {family} curve",
+         snapshot=lambda step, ema: score(step, ema, normalizer), snapshot_every=every)
+
+
 def weights_sha256(net: torch.nn.Module) -> str:
     """SHA-256 of a network's parameters and buffers (names, shapes, dtypes and bytes, in state-dict
     order): equal for bit-identical weights whatever file format holds them."""
@@ -195,9 +235,11 @@ def weights_sha256(net: torch.nn.Module) -> str:
     return h.hexdigest()
 
 
-def _fit(policy, normalizer, episodes, spec, cfg: PretrainConfig, steps: int, seed: int, what: str = "") -> dict:
-    """Behaviour cloning for at most `steps` gradient steps (see PretrainConfig for early stopping);
-    the policy ends with the kept EMA weights. -> info (steps run, best step, losses)."""
+def _fit(policy, normalizer, episodes, spec, cfg: PretrainConfig, steps: int, seed: int, what: str = "",
+         snapshot: Callable[[int, torch.nn.Module], None] | None = None, snapshot_every: int = 0) -> dict:
+    """Behaviour cloning for `steps` gradient steps (at most, with early stopping); the policy ends with
+    the kept EMA weights. `snapshot(step, ema)` is called every `snapshot_every` steps (the convergence
+    curves). -> info (steps run, kept step, losses)."""
     gen = torch.Generator().manual_seed(seed)
     train_eps, hold_eps = split_demos(episodes, cfg.holdout, seed)
     obs, chunks = demo_tensors(train_eps, spec, normalizer)
@@ -207,20 +249,26 @@ def _fit(policy, normalizer, episodes, spec, cfg: PretrainConfig, steps: int, se
     policy.train()
     best = (math.inf, 0, None)  # (held-out loss, step, EMA state)
     checks_without_gain, step = 0, 0
-    ticker, detail = Ticker(f"pretraining {what}", steps, "BC steps (the cap; early stopping may end it)"), ""
+    unit = "BC steps (the cap; early stopping may end it)" if cfg.early_stopping and held else "BC steps"
+    ticker, detail = Ticker(f"pretraining {what}", steps, unit), ""
     while step < steps:
-        lr = cfg.lr_min + 0.5 * (cfg.lr - cfg.lr_min) * (1 + math.cos(math.pi * step / max(steps, 1)))
         for g in opt.param_groups:
-            g["lr"] = lr
+            g["lr"] = bc_lr(cfg, step, steps)
         idx = torch.randint(0, len(obs), (min(cfg.batch_size, len(obs)),), generator=gen)
         loss = policy.bc_loss(obs[idx], chunks[idx], gen)
         opt.zero_grad()
         loss.backward()
         opt.step()
-        with torch.no_grad():
-            for pe, p in zip(ema.parameters(), policy.parameters()):
-                pe.lerp_(p, 1 - cfg.ema)
         step += 1
+        if step < cfg.ema_start or step % cfg.ema_every == 0:
+            with torch.no_grad():  # before ema_start the EMA is a copy of the weights (DPPO's)
+                for pe, p in zip(ema.parameters(), policy.parameters()):
+                    if step < cfg.ema_start:
+                        pe.copy_(p)
+                    else:
+                        pe.lerp_(p, 1 - cfg.ema)
+        if snapshot is not None and snapshot_every and step % snapshot_every == 0:
+            snapshot(step, ema)
         if cfg.early_stopping and held is not None and step % cfg.check_every == 0 and step < steps:
             h = _eval_loss(ema, *held, seed)
             if h < best[0] * (1 - cfg.min_delta):
@@ -237,7 +285,7 @@ def _fit(policy, normalizer, episodes, spec, cfg: PretrainConfig, steps: int, se
         kept_loss, kept_step = best[0], best[1]
     policy.load_state_dict(ema.state_dict())
     policy.nfe = 0
-    note(f"pretraining {what}: {'stopped early at' if step < steps else 'ran its cap of'} {step:,} BC steps "
+    note(f"pretraining {what}: {'stopped early at' if step < steps else 'ran'} {step:,} BC steps "
          f"in {time.perf_counter() - ticker.t0:.0f} s, kept the EMA weights of step {kept_step:,}")
     info = {"bc_steps": step, "bc_steps_cap": steps, "kept_step": kept_step, "stopped_early": step < steps,
             "train_loss": float(_eval_loss(policy, obs, chunks, seed))}

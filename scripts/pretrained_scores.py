@@ -1,73 +1,143 @@
-"""The shared pretrained policy's score on each real suite's default tasks, for both policy families:
-exactly the env-step-0 evaluation of a seed-0 `quick` trial (GRPO's harness DDPM sampler for the
-diffusion family, the mean for the Gaussian one), from the same cache entries the trials use.
-Writes docs/results/pretrained-scores.md and .json. Run: .venv/bin/python scripts/pretrained_scores.py [suite ...]"""
+"""Behaviour cloning's convergence: each family's evaluation score against BC steps on the default tasks,
+under the recipe trials use (bench.pretrain.PretrainConfig at the `quick` budget), scored exactly as a
+trial's env-step-0 evaluation (the harness's sampler, the same states and noise). With the constant
+learning rate after warm-up, the weights at step s are the start a trial of s BC steps gets, so one run
+per (task, family, seed) gives the whole curve. Rows are appended to docs/results/bc-curves.json as jobs
+finish (a rerun skips the jobs it holds); the table (.md) and the figure are written from it.
+
+    .venv/bin/python scripts/pretrained_scores.py --suites metaworld --seeds 0 --steps 40000 --every 5000
+"""
 
 from __future__ import annotations
 
+import argparse
 import json
-import sys
+import multiprocessing as mp
 import time
 from pathlib import Path
 
-import torch
-
-from bench.evaluation import Evaluator
-from bench.export import EvalParts, act_with
-from bench.method import EVAL_SAMPLER
-from bench.overrides import trial_config
-from bench.pretrain import pretrain
-from bench.registry import SUITES
-from bench.trial import TrialSpec, pretrain_args
-
-FAMILIES = {"diffusion": "grpo", "gaussian": "gaussian_ppo"}  # a method of each family with the harness sampler
-OUT = Path(__file__).resolve().parent.parent / "docs" / "results" / "pretrained-scores"
+FAMILIES = {"diffusion": "grpo", "gaussian": "gaussian_ppo", "flow": "reinflow"}  # a method of each family
+OUT = Path(__file__).resolve().parent.parent / "docs" / "results" / "bc-curves"
 
 
-def score(suite_name: str, task: str, method: str) -> dict:
-    spec = TrialSpec(suite_name, task, method, 0, "quick")
-    suite, method_cls, budget, _, settings = trial_config(spec)
-    args = pretrain_args(spec)
-    t0 = time.perf_counter()
-    policy, normalizer, info, built_s = pretrain(*args)
-    env_spec = settings.chunk.apply(suite.spec(task))
-    ev = Evaluator(suite, task, env_spec, budget.eval_episodes, spec.seed)
-    parts = EvalParts(EVAL_SAMPLER if method_cls.policy_family == "diffusion" else None)
-    try:
-        det = env_spec.eval_deterministic
-        rets, succ, _ = ev.run(normalizer, lambda o: act_with(policy, parts, o, ev.generator, det))
-    finally:
-        ev.close()
-    norm = suite.normalized_score(task, rets, succ)
-    return {"suite": suite_name, "task": task, "family": method_cls.policy_family,
-            "normalized_score": float(norm.mean()),
-            "success_rate": float(succ.mean()), "return_mean": float(rets.mean()), "episodes": len(rets),
-            "bc_steps": info["bc_steps"], "kept_step": info["kept_step"], "seconds": time.perf_counter() - t0}
+def curve(job: tuple) -> list[dict]:
+    """One (suite, task, family, seed): the score of the EMA weights every `every` BC steps."""
+    suite_name, task, family, seed, steps, every, sets = job
+    import torch
 
-
-def main(suites: list[str]) -> None:
     torch.set_num_threads(1)
+    from bench.evaluation import Evaluator
+    from bench.export import EvalParts, act_with
+    from bench.method import EVAL_SAMPLER
+    from bench.overrides import resolve_trial
+    from bench.pretrain import bc_curve
+    from bench.spec import TrialSpec
+
+    plan = resolve_trial(TrialSpec(suite_name, task, FAMILIES[family], seed, "quick", tuple(sorted(sets.items()))))
+    suite, env_spec = plan.suite, plan.env_spec
+    args = list(plan.pretrain_args())
+    recipe_steps, args[5] = args[5], steps
+    parts = EvalParts(EVAL_SAMPLER if family == "diffusion" else None)
+    rows, t0 = [], time.perf_counter()
+
+    def score(step, policy, normalizer):
+        ev = Evaluator(suite, task, env_spec, plan.budget.eval_episodes, seed)
+        try:
+            rets, succ, _ = ev.run(normalizer, lambda o: act_with(policy, parts, o, ev.generator,
+                                                                  env_spec.eval_deterministic))
+        finally:
+            ev.close()
+        rows.append({"suite": suite_name, "task": task, "family": family, "seed": seed, "bc_steps": step,
+                     "recipe_steps": recipe_steps, "demos": args[6], "episodes": len(rets),
+                     "normalized_score": float(suite.normalized_score(task, rets, succ).mean()),
+                     "success_rate": float(succ.mean()), "return_mean": float(rets.mean()),
+                     "seconds": time.perf_counter() - t0, "settings": sets})
+        print(json.dumps(rows[-1]), flush=True)
+
+    bc_curve(*args[:8], every=every, score=score)
+    return rows
+
+
+def write_outputs(rows: list[dict]) -> None:
+    """The table (mean over seeds per BC step) and the figure, from the rows."""
+    import numpy as np
+    import pandas as pd
+
+    df = pd.DataFrame(rows)
+    lines = ["# Behaviour cloning's convergence (generated by scripts/pretrained_scores.py)", "",
+             "Mean normalized score over seeds of the EMA weights after each number of BC steps (the start a",
+             "trial of that many steps gets), scored as a trial's env-step-0 evaluation. `recipe` marks the",
+             "`quick` budget's step count; `gain after` is the best later mean minus the recipe's.", ""]
+    for (suite, task), g in df.groupby(["suite", "task"], sort=True):
+        steps = sorted(g["bc_steps"].unique())
+        lines += [f"## {suite} / {task}", "", "| family | seeds | demos | " + " | ".join(f"{s:,}" for s in steps)
+                  + " | gain after recipe |", "|---" * (len(steps) + 4) + "|"]
+        for fam, f in g.groupby("family", sort=True):
+            mean = f.groupby("bc_steps")["normalized_score"].mean()
+            recipe = int(f["recipe_steps"].iloc[0])
+            cells = [f"{mean[s]:.1f}" + (" (recipe)" if s == recipe else "") if s in mean else "" for s in steps]
+            later = mean[mean.index > recipe]
+            gain = f"{later.max() - mean[recipe]:+.1f}" if recipe in mean and len(later) else "-"
+            lines.append(f"| {fam} | {f['seed'].nunique()} | {int(f['demos'].iloc[0])} | " + " | ".join(cells)
+                         + f" | {gain} |")
+        lines.append("")
+    OUT.with_suffix(".md").write_text("\n".join(lines))
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    cells = sorted(df.groupby(["suite", "task"]).groups)
+    fig, axes = plt.subplots(1, len(cells), figsize=(4.2 * len(cells), 3.4), squeeze=False)
+    for ax, (suite, task) in zip(axes[0], cells):
+        g = df[(df["suite"] == suite) & (df["task"] == task)]
+        for fam, f in g.groupby("family", sort=True):
+            mean = f.groupby("bc_steps")["normalized_score"].mean()
+            line, = ax.plot(mean.index, mean.to_numpy(), marker="o", label=fam)
+            ax.scatter(f["bc_steps"], f["normalized_score"], s=8, alpha=0.4, color=line.get_color())
+        ax.axvline(int(g["recipe_steps"].iloc[0]), color="grey", ls=":", lw=1)
+        ax.set(title=f"{suite} / {task}", xlabel="BC steps", ylim=(min(0, np.floor(g["normalized_score"].min())),
+                                                                  max(100, g["normalized_score"].max())))
+    axes[0][0].set_ylabel("normalized score at env step 0")
+    axes[0][-1].legend(fontsize=8)
+    fig.tight_layout()
+    fig_dir = OUT.parent / "figures"
+    fig_dir.mkdir(parents=True, exist_ok=True)
+    fig.savefig(fig_dir / "bc-curves.png", dpi=110)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--suites", default="metaworld,robosuite,gym")
+    ap.add_argument("--families", default=",".join(FAMILIES))
+    ap.add_argument("--seeds", default="0,1,2")
+    ap.add_argument("--steps", type=int, default=40_000, help="BC steps of each run (the curve's end)")
+    ap.add_argument("--every", type=int, default=5_000, help="BC steps between scores")
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--set", action="append", default=[], help="policy.* overrides, as bench run's --set")
+    ap.add_argument("--tables-only", action="store_true", help="rewrite the table and figure from the json")
+    a = ap.parse_args()
     path = OUT.with_suffix(".json")
     rows = json.loads(path.read_text()) if path.exists() else []
-    done = {(r["suite"], r["task"], r["family"]) for r in rows}
-    for name in suites:
-        for task in SUITES.get(name)().default_tasks:
-            for family, method in FAMILIES.items():
-                if (name, task, family) in done:
-                    continue
-                rows.append(score(name, task, method))
-                print(json.dumps(rows[-1]), flush=True)
+    if not a.tables_only:
+        from bench.config import parse_sets
+        from bench.registry import SUITES
+
+        sets = parse_sets(a.set)
+        done = {(r["suite"], r["task"], r["family"], r["seed"], json.dumps(r["settings"], sort_keys=True))
+                for r in rows}
+        jobs = [(s, t, f, int(seed), a.steps, a.every, sets) for s in a.suites.split(",")
+                for t in SUITES.get(s)().default_tasks for f in a.families.split(",") for seed in a.seeds.split(",")
+                if (s, t, f, int(seed), json.dumps(sets, sort_keys=True)) not in done]
+        with mp.get_context("spawn").Pool(a.workers) as pool:
+            for got in pool.imap_unordered(curve, jobs):
+                rows += got
                 path.parent.mkdir(parents=True, exist_ok=True)
                 path.write_text(json.dumps(rows, indent=1) + "\n")
-    lines = ["# Pretrained scores on the default tasks (env step 0 of a seed-0 quick trial)", "",
-             "| suite | task | family | normalized score | success | return | episodes | BC steps (kept) |",
-             "|---|---|---|---|---|---|---|---|"]
-    for r in sorted(rows, key=lambda r: (r["suite"], r["task"], r["family"])):
-        lines.append(f"| {r['suite']} | {r['task']} | {r['family']} | {r['normalized_score']:.1f} | "
-                     f"{r['success_rate']:.2f} | {r['return_mean']:.1f} | {r['episodes']} | "
-                     f"{r['bc_steps']:,} ({r['kept_step']:,}) |")
-    OUT.with_suffix(".md").write_text("\n".join(lines) + "\n")
+    if rows:
+        write_outputs(rows)
 
 
 if __name__ == "__main__":
-    main(sys.argv[1:] or ["metaworld", "robosuite", "gym"])
+    main()
