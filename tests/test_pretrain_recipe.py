@@ -1,0 +1,59 @@
+"""Behaviour cloning runs a fixed recipe: every budgeted step, DPPO's warm-up and EMA, no early stopping
+by default; a convergence curve's snapshot at step s is exactly the start a trial of s steps gets."""
+
+import math
+from dataclasses import replace
+
+import pytest
+import torch
+
+from bench.overrides import resolve_trial
+from bench.pretrain import PretrainConfig, bc_curve, bc_lr, pretrain, weights_sha256
+from bench.spec import TrialSpec
+
+
+def test_the_learning_rate_warms_up_then_stays_or_decays():
+    cfg = PretrainConfig(lr=1e-3, lr_min=1e-4, warmup_steps=10)
+    assert bc_lr(cfg, 0, 100) == pytest.approx(1e-4) and bc_lr(cfg, 5, 100) == pytest.approx(5.5e-4)
+    assert bc_lr(cfg, 10, 100) == bc_lr(cfg, 99, 100) == bc_lr(cfg, 10, 10**6) == 1e-3  # independent of length
+    cos = replace(cfg, lr_schedule="cosine")
+    assert bc_lr(cos, 10, 100) == pytest.approx(1e-3) and bc_lr(cos, 100, 100) == pytest.approx(1e-4)
+    assert bc_lr(cos, 55, 100) == pytest.approx(1e-4 + 0.5 * 9e-4 * (1 + math.cos(math.pi * 0.5)))
+
+
+def _args(steps, **pretrain_sets):
+    sets = {"policy.ema_start": "50", **{f"policy.{k}": str(v) for k, v in pretrain_sets.items()}}
+    sets = tuple(sorted(sets.items()))
+    args = list(resolve_trial(TrialSpec("toy", "reach", "grpo", 0, "smoke", sets)).pretrain_args())
+    args[5] = steps
+    return args
+
+
+def test_every_budgeted_step_runs_even_with_a_held_out_split(tmp_path, monkeypatch):
+    monkeypatch.setenv("DIFFRL_BENCH_CACHE", str(tmp_path))
+    _, _, info, _ = pretrain(*_args(240, holdout=0.2, check_every=20, patience=1))
+    assert info["bc_steps"] == info["kept_step"] == 240 and not info["stopped_early"]
+    assert math.isfinite(info["heldout_loss"])  # measured and reported, never used to stop
+
+
+def test_a_curve_snapshot_is_the_start_of_a_trial_of_that_many_steps(tmp_path, monkeypatch):
+    monkeypatch.setenv("DIFFRL_BENCH_CACHE", str(tmp_path))
+    snaps = {}
+    bc_curve(*_args(240)[:8], every=120, score=lambda step, ema, norm: snaps.setdefault(step, weights_sha256(ema)))
+    assert sorted(snaps) == [120, 240]
+    for steps in (120, 240):
+        policy, _, info, _ = pretrain(*_args(steps))
+        assert weights_sha256(policy) == snaps[steps] == info["weights_sha256"]
+
+
+def test_the_ema_copies_the_weights_until_ema_start(tmp_path, monkeypatch):
+    """Before ema_start the EMA is the weights themselves (DPPO resets it to the model until epoch 20)."""
+    monkeypatch.setenv("DIFFRL_BENCH_CACHE", str(tmp_path))
+    seen = []
+
+    def score(step, ema, norm):
+        seen.append([p.detach().clone() for p in ema.parameters()])
+
+    bc_curve(*_args(60)[:8], every=30, score=score)
+    policy, _, _, _ = pretrain(*_args(30, ema=0.5))  # the decay is irrelevant before ema_start (50)
+    assert all(torch.equal(a, b) for a, b in zip(seen[0], policy.parameters()))
