@@ -83,7 +83,7 @@ def test_dlpo_beta0_gradients_equal_plain_policy_gradient(pg):
 
 
 def test_dlpo_demo_term_is_the_pretraining_bc_loss():
-    method, ctx = _dlpo(demo_coef=0.5)
+    method, ctx = _dlpo(demo_coef=0.5, **{"policy.holdout": 0.1})  # the default trains BC on every demo
     try:
         episodes, _ = get_demos(ctx.suite, ctx.task, ctx.budget.demo_episodes)
         # behaviour cloning's split: a permutation seeded by the trial's pretraining seed, 10% held out
@@ -185,7 +185,14 @@ def test_ncdpo_recomputed_chain_reproduces_executed_actions():
         ctx.env.close()
 
 
-def test_ncdpo_gradient_flows_through_every_denoising_step():
+def test_ncdpo_gradient_flows_through_every_denoising_step(monkeypatch):
+    # DPPO's x0 clamp to [-1, 1] legitimately zeroes a step's gradient where every predicted x0 is
+    # outside it (the first step from pure noise divides by sqrt(alpha_bar) ~ 0.01): the graph's reach
+    # is checked with the clamp off
+    import bench.policies.diffusion as diffusion
+
+    unclamped = diffusion.predict_x0
+    monkeypatch.setattr(diffusion, "predict_x0", lambda x, eps, ab_t, clamp=True: unclamped(x, eps, ab_t, False))
     method, ctx = _ncdpo()
     try:
         n = 12
