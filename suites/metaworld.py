@@ -65,10 +65,17 @@ def _train_tasks(name: str) -> tuple:
 @cache
 def _test_tasks(name: str) -> tuple:
     """ML1(`name`, seed=0)'s 50 test tasks: placements drawn apart from the training ones, held out
-    for evaluation (no demonstration or training episode starts from them)."""
+    for evaluation (no demonstration or training episode starts from them). ML1 hides the goal from
+    the observation (meta-RL infers it); these tasks show it, as training's MT1 tasks do."""
+    import pickle
+
     import metaworld
 
-    return tuple(metaworld.ML1(name, seed=0).test_tasks)
+    out = []
+    for t in metaworld.ML1(name, seed=0).test_tasks:
+        data = pickle.loads(t.data)  # Meta-World's own task record, built in this process
+        out.append(metaworld._encode_task(t.env_name, {**data, "partially_observable": False}))
+    return tuple(out)
 
 
 def reset_to(env, tasks: tuple, state_id: int) -> np.ndarray:

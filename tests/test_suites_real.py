@@ -155,9 +155,22 @@ def test_evaluation_states_are_disjoint_from_training_and_demonstration_states(n
     train = np.stack(train_starts + [fresh])
     for obs in eval_starts:
         assert np.abs(train - obs).max(axis=1).min() > 1e-6  # not one training state
-    if name == "metaworld":  # the goal (observation 36:39) of every evaluation is a held-out one
+    if name == "metaworld":  # every evaluation shows its goal (observation 36:39), and it is a held-out one
+        import pickle
+
+        from suites.metaworld import _test_tasks
+
+        held_out = [pickle.loads(t.data)["rand_vec"].tolist() for t in _test_tasks(task)]  # our own records
         train_goals, eval_goals = np.round(train[:, 36:39], 6), np.round(np.stack(eval_starts)[:, 36:39], 6)
         assert not {tuple(g) for g in train_goals} & {tuple(g) for g in eval_goals}
+        assert (np.abs(eval_goals).sum(axis=1) > 0).all()  # not hidden (ML1's own tasks zero it)
+        eval_env = suite.make_eval_env(task, 1, seed=4)
+        try:
+            for k in ids[:5]:
+                obs, env = eval_env.reset(np.array([k]))[0], eval_env.envs[0].unwrapped
+                assert np.allclose(obs[36:39], env._target_pos) and env._last_rand_vec.tolist() in held_out
+        finally:
+            eval_env.close()
 
 
 @pytest.mark.parametrize("name", list(CASES))
