@@ -65,9 +65,10 @@ class GroupResult:
     poi: {(method, versus): Interval} of P(method > versus); taus (K,) and profiles {method: (point, low,
     high), each (K,)}: the performance profiles; efficiency: {(axis, method): (grid (G,), point, low, high)}
     IQM curves on each of AXES; per_task: one row per (task, method) with score, start and improvement and
-    their intervals, compute and samplers; task_curves: {(task, method): (grid, point, low, high, runs)};
-    ranks: {method: rank as printed}; compute: {method: mean env steps, optimizer steps, NFE, wall seconds
-    per ranked run, and "eval_sampler"}."""
+    their intervals, compute and samplers (own_score: the final score under the method's own sampler);
+    task_curves: {(task, method): (grid, point, low, high, runs)}; ranks: {method: rank as printed};
+    compute: {method: mean env steps, optimizer steps, NFE, wall seconds per ranked run, and
+    "eval_sampler"}."""
 
     group: Group
     aggregates: dict[str, dict[str, Interval]]
@@ -89,6 +90,7 @@ class Analysis:
 
     groups: list[GroupResult]
     superseded: pd.DataFrame
+    basis: str = "common"  # the evaluation sampler every score is under (on_basis)
 
 
 def final_rows(df: pd.DataFrame) -> tuple[pd.DataFrame, pd.DataFrame]:
@@ -203,15 +205,34 @@ def merge_samplers(joined: Iterable[str]) -> str:
     return ", ".join(sorted({s for j in joined for s in j.split(", ") if s != "?"})) or "?"
 
 
-def analyze(df: pd.DataFrame, reps: int, seed: int) -> Analysis:
-    """Everything the report shows, as plain tables and arrays."""
-    df = with_overall(df)
+SCORE_BASES = ("common", "own")
+
+
+def on_basis(df: pd.DataFrame, basis: str) -> pd.DataFrame:
+    """The table scored under `basis`: "own" keeps each method's own evaluation sampler; "common" puts
+    its family's common sampler's score, success rate, return and name (the common_* columns) in
+    normalized_score, success_rate, return_mean and eval_sampler, where a row records them (a table
+    written before them keeps its own). The own score stays in own_score, its sampler in own_sampler."""
+    if basis not in SCORE_BASES:
+        raise ValueError(f"score basis {basis!r}; accepted: {', '.join(SCORE_BASES)}")
+    df = df.assign(own_score=df["normalized_score"], own_sampler=df["eval_sampler"])
+    if basis == "common" and "common_score" in df:
+        has = df["common_score"].notna()
+        for own, common in (("normalized_score", "common_score"), ("success_rate", "common_success_rate"),
+                            ("return_mean", "common_return_mean"), ("eval_sampler", "common_sampler")):
+            df[own] = df[own].where(~has, df[common])
+    return df
+
+
+def analyze(df: pd.DataFrame, reps: int, seed: int, basis: str = "common") -> Analysis:
+    """Everything the report shows, as plain tables and arrays, scored under `basis` (`on_basis`)."""
+    df = with_overall(on_basis(df, basis))
     final, superseded = final_rows(df)
     groups = build_groups(df, final)
     curves = run_curves(df, final)
     tid = {(r.suite, r.budget, r.task, r.method, int(r.seed)): r.trial_id
            for r in final[["suite", "budget", "task", "method", "seed", "trial_id"]].itertuples(index=False)}
-    out = Analysis([], superseded)
+    out = Analysis([], superseded, basis)
     firsts = df[(df["status"] == "ok") & (df["eval_index"] == 0)]
     start_scores = dict(zip(firsts["trial_id"], firsts["normalized_score"].astype(np.float64)))
     for grp in groups:
@@ -253,7 +274,9 @@ def analyze(df: pd.DataFrame, reps: int, seed: int) -> Analysis:
                              "success_rate": float(c["success_rate"].mean()),
                              "return_mean": float(c["return_mean"].mean()),
                              "env_steps": float(c["env_steps"].mean()), "wall_s": float(c["wall_s"].mean()),
-                             "nfe": float(c["nfe"].mean()), "eval_sampler": samplers(c)})
+                             "nfe": float(c["nfe"].mean()), "eval_sampler": samplers(c),
+                             "own_score": float(c["own_score"].mean()),
+                             "own_sampler": ", ".join(sorted(c["own_sampler"].dropna().astype(str).unique())) or "?"})
             grid, mat = _curve_matrix([[curves[i]] for i in c["trial_id"]], "env_steps")
             task_curves[(task, method)] = (grid, *stats.curve_ci(
                 mat, stats.mean, reps, stats.stream_seed(seed, lab, task, method, "task-curve")), len(c))

@@ -58,6 +58,8 @@ def _parser() -> argparse.ArgumentParser:
     rep.add_argument("--results", nargs="+", default=["results"], metavar="DIR",
                      help="one or more results directories, merged into one leaderboard")
     rep.add_argument("--out", default="reports")
+    rep.add_argument("--scores", default="common", choices=("common", "own"),
+                     help="rank under each family's common evaluation sampler (default) or each method's own")
     rep.add_argument("--reps", default="2000", help="bootstrap replicates per interval (default 2000)")
     rep.add_argument("--seed", default="0", help="seed of the bootstrap resampling (default 0)")
 
@@ -219,7 +221,7 @@ def cmd_report(args) -> None:
         seed = int(args.seed)
     except ValueError:
         raise UserError(f"--seed must be an integer, got {args.seed!r}") from None
-    out = generate([Path(d) for d in args.results], Path(args.out), reps=reps, seed=seed)
+    out = generate([Path(d) for d in args.results], Path(args.out), reps=reps, seed=seed, basis=args.scores)
     print(f"wrote {out['markdown']}, {out['html']}, {out['csv']}, {out['json']} and {out['figures']}/")
 
 

@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import copy
 from abc import ABC, abstractmethod
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, ClassVar
 
 import numpy as np
@@ -31,6 +31,10 @@ from bench.seeding import derive_seed
 from bench.suite import ChunkVecEnv, EnvSpec
 
 EVAL_SAMPLER = SamplerConfig("ddpm")
+# each family's common evaluation sampler, beside a method's own: every row is scored under both, and
+# methods of one family are compared under the common one (DDPM over all K steps, the Gaussian's mean,
+# the flow's noise-free ODE)
+COMMON_SAMPLERS = {"diffusion": "ddpm", "gaussian": "gaussian-mean", "flow": "flow-ode"}
 
 
 @dataclass(kw_only=True)
@@ -158,6 +162,13 @@ class Method(ABC):
         """What `act` evaluates with (and what an exported policy keeps): the diffusion sampler, plus
         any frozen network that runs the first denoising steps."""
         return EvalParts(self.eval_sampler_config() if self.policy_family == "diffusion" else None)
+
+    def common_parts(self) -> EvalParts:
+        """This method's policy under its family's common sampler (COMMON_SAMPLERS): for diffusion, DDPM
+        over all K steps in place of its own sampler, with any frozen network of `eval_parts` (DPPO's
+        early steps, which are part of its policy)."""
+        parts = self.eval_parts()
+        return replace(parts, sampler=EVAL_SAMPLER) if self.policy_family == "diffusion" else parts
 
     def sampler_label(self) -> str:
         """The evaluation sampler's label as the evaluation config says it: the diffusion sampler's kind,

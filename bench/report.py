@@ -87,9 +87,12 @@ def task_table(r: GroupResult) -> Table:
              _ci((d["score"], d["ci_low"], d["ci_high"])),
              _ci((d["improvement"], d["improvement_low"], d["improvement_high"])),
              _num(d["success_rate"]), _num(d["return_mean"], 3), _num(d["env_steps"], 0), _num(d["grad_steps"], 0),
-             _num(d["nfe"], 0), _num(d["wall_s"], 1)] for d in r.per_task.to_dict("records")]
+             _num(d["nfe"], 0), _num(d["wall_s"], 1),
+             "=" if d["own_sampler"] == d["eval_sampler"] else f"{d['own_sampler']}: {d['own_score']:.1f}"]
+            for d in r.per_task.to_dict("records")]
     return ["task", "method", "eval sampler", "seeds", "pretrained (step 0) [95% CI]", "final [95% CI]",
-            "improvement [95% CI]", "success rate", "return", "env steps", "optimizer steps", "nfe", "wall s"], rows
+            "improvement [95% CI]", "success rate", "return", "env steps", "optimizer steps", "nfe", "wall s",
+            "final under its own sampler"], rows
 
 
 def poi_table(r: GroupResult) -> Table:
@@ -109,7 +112,13 @@ def failed_table(df: pd.DataFrame) -> Table:
     return ["suite", "budget", "task", "method", "seed", "status", "error (last line)"], rows
 
 
-def provenance(df: pd.DataFrame, reps: int, seed: int) -> list[tuple[str, str]]:
+SCORES = {"common": "each policy family's common evaluation sampler (diffusion: DDPM over all K steps; Gaussian: "
+                    "its mean; flow: its noise-free ODE), the same for every method of a family; the per-task "
+                    "table shows each method's own beside it",
+          "own": "each method's own evaluation sampler (the eval sampler column)"}
+
+
+def provenance(df: pd.DataFrame, reps: int, seed: int, basis: str = "common") -> list[tuple[str, str]]:
     import matplotlib
     import scipy
 
@@ -127,6 +136,7 @@ def provenance(df: pd.DataFrame, reps: int, seed: int) -> list[tuple[str, str]]:
         ("git revisions", ", ".join(sorted({m.get("git_rev") or "?" for m in metas})) or "?"),
         ("versions", "; ".join(f"{k} {'/'.join(sorted(v))}" for k, v in sorted(versions.items())) or "?"),
         ("hardware", "; ".join(sorted({str(m.get("hardware", "?")) for m in metas})) or "?"),
+        ("scores", SCORES[basis]),
         ("evaluation rule", "; ".join(sorted({str(m["eval_rule"]) for m in metas if "eval_rule" in m})) or "?"),
         ("trials finished", f"{done.min()} to {done.max()}" if len(done) else "?"),
         ("statistics", f"stratified bootstrap, {reps} replicates, seed {seed}, 95% percentile intervals; "
@@ -298,7 +308,7 @@ def write_numbers(out_dir: Path, result: Analysis, reps: int, seed: int) -> None
 
 
 def generate(results_dirs: Path | list[Path], out_dir: Path, reps: int = stats.DEFAULT_REPS,
-             seed: int = stats.DEFAULT_SEED) -> dict[str, Path]:
+             seed: int = stats.DEFAULT_SEED, basis: str = "common") -> dict[str, Path]:
     """Write the report for one or more results directories (merged, see `bench.results.load_many`);
     -> {"markdown", "html", "csv", "json", "figures"} paths."""
     if int(reps) < 1:
@@ -310,7 +320,9 @@ def generate(results_dirs: Path | list[Path], out_dir: Path, reps: int = stats.D
     out_dir = Path(out_dir)
     fig_dir = out_dir / "figures"
     fig_dir.mkdir(parents=True, exist_ok=True)
-    result = analysis.analyze(df, int(reps), int(seed))
+    if basis not in analysis.SCORE_BASES:
+        raise UserError(f"--scores {basis}: accepted: {', '.join(analysis.SCORE_BASES)}")
+    result = analysis.analyze(df, int(reps), int(seed), basis)
 
     from bench.plots import group_figures
 
@@ -323,7 +335,7 @@ def generate(results_dirs: Path | list[Path], out_dir: Path, reps: int = stats.D
             (fig_dir / f"{n}.svg").write_bytes(svg)
         figs.append(named)
     write_numbers(out_dir, result, int(reps), int(seed))
-    sections, prov = _sections(df, result, figs), provenance(df, int(reps), int(seed))
+    sections, prov = _sections(df, result, figs), provenance(df, int(reps), int(seed), basis)
     videos = [(v.name, os.path.relpath(v, out_dir)) for d in dirs for v in sorted((d / "videos").glob("*.mp4"))]
     if videos:  # written by `bench eval --video <results>/videos`
         sections += [("h2", "Videos"), ("links", videos)]

@@ -20,12 +20,13 @@ KEY = ["suite", "task", "method", "seed", "budget", "config_hash"]
 COLUMNS = KEY + [
     "trial_id", "status", "eval_index", "iteration", "env_steps", "wall_s", "nfe", "grad_steps", "episodes_seen",
     "return_mean", "return_std", "success_rate", "normalized_score", "eval_episodes", "eval_sampler",
-    "eval_env_steps", "eval_s", "pretrain_s", "metrics",
+    "eval_env_steps", "eval_s", "pretrain_s", "common_sampler", "common_score", "common_success_rate",
+    "common_return_mean", "metrics",
     "error", "config", "meta", "resume_exact", "schema_version", "finished_at", "attempts",
 ]
 
 # columns added within a schema version (timings): a table written before them reads with them empty
-ADDED_COLUMNS = ("pretrain_s",)
+ADDED_COLUMNS = ("pretrain_s", "common_sampler", "common_score", "common_success_rate", "common_return_mean")
 
 
 def trial_id(key: dict[str, Any]) -> str:

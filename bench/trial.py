@@ -19,9 +19,9 @@ from bench.curves import curve_row, run_name, trial_log
 from bench.data import Normalizer
 from bench.device import move_nets, resolve_device
 from bench.evaluation import Evaluator
-from bench.export import EvalParts, policy_blob, save_blob
+from bench.export import EvalParts, act_with, policy_blob, save_blob
 from bench.memory import memory_limit
-from bench.method import EVAL_SAMPLER, TrialContext
+from bench.method import COMMON_SAMPLERS, EVAL_SAMPLER, TrialContext
 from bench.numerics import cpu_model, fingerprint
 from bench.overrides import config_hash, resolve_trial  # noqa: F401 (config_hash: re-exported)
 from bench.pretrain import build_policy, pretrain
@@ -126,15 +126,24 @@ def _run(spec: TrialSpec, t0: float):
         te = time.perf_counter()
         rets, succ, eval_steps = evaluator.run(
             normalizer, lambda o: method.act(o, policy_spec.eval_deterministic, evaluator.generator))
-        nfe_eval += policy.nfe - nfe_before
         norm = suite.normalized_score(spec.task, rets, succ)
+        common = COMMON_SAMPLERS[method.policy_family]
+        if common == method.eval_sampler:  # the method's own sampler is its family's common one
+            c_rets, c_succ, c_norm = rets, succ, norm
+        else:  # the same states and noise under the common sampler
+            parts = method.common_parts()
+            c_rets, c_succ, _ = evaluator.run(normalizer, lambda o: act_with(
+                policy, parts, o, evaluator.generator, policy_spec.eval_deterministic))
+            c_norm = suite.normalized_score(spec.task, c_rets, c_succ)
+        nfe_eval += policy.nfe - nfe_before
         records.append({
             "eval_index": len(records), "iteration": iteration, "env_steps": counters.env_steps,
             "wall_s": time.perf_counter() - t0, "nfe": policy.nfe - nfe_eval, "grad_steps": counters.grad_steps,
             "episodes_seen": counters.episodes, "return_mean": float(rets.mean()), "return_std": float(rets.std()),
             "success_rate": float(succ.mean()), "normalized_score": float(norm.mean()),
             "eval_episodes": len(rets), "eval_sampler": method.eval_sampler, "eval_env_steps": eval_steps,
-            "eval_s": time.perf_counter() - te,
+            "eval_s": time.perf_counter() - te, "common_sampler": common, "common_score": float(c_norm.mean()),
+            "common_success_rate": float(c_succ.mean()), "common_return_mean": float(c_rets.mean()),
             "pretrain_s": pretrain_s,  # seconds this trial spent building the shared pretrained policy
             "metrics": {k: float(v) for k, v in metrics.items()},
         })

@@ -11,6 +11,7 @@ import torch
 from bench import check, numerics
 from bench.config import get_budget
 from bench.errors import UserError
+from bench.method import COMMON_SAMPLERS
 from bench.overrides import config_hash
 from bench.registry import METHODS, SUITES
 from bench.trial import TrialSpec, build_method, run_trial
@@ -25,7 +26,7 @@ LONGEST_TOY_TASK = max(TOY_TASKS, key=lambda t: SUITES.get("toy")().spec(t).max_
 _smoke_runs: dict[tuple[str, str], dict] = {}
 
 
-def _smoke(method: str, task: str) -> dict:
+def _smoke(method: str, task: str):
     """One smoke trial per (method, toy task), shared by the tests below."""
     if (method, task) not in _smoke_runs:
         _smoke_runs[method, task] = run_trial(TrialSpec("toy", task, method, 0, "smoke"))
@@ -59,7 +60,11 @@ def test_smoke_trial(method, task):
     # group methods may skip every update on a task whose groups all tie, so no grad_steps > 0 here
     assert [r["grad_steps"] for r in recs] == sorted(r["grad_steps"] for r in recs)
     assert recs[-1]["nfe"] > 0
-    for r in recs:
+    common = COMMON_SAMPLERS[METHODS.get(method).policy_family]
+    for r in recs:  # every row is scored under the method's own sampler and under its family's common one
+        assert r["common_sampler"] == common and math.isfinite(r["common_score"])
+        if r["eval_sampler"] == common:
+            assert (r["common_score"], r["common_success_rate"]) == (r["normalized_score"], r["success_rate"])
         assert r["eval_episodes"] == budget.eval_episodes
         assert 0.0 <= r["success_rate"] <= 1.0
         assert all(math.isfinite(r[k]) for k in ("return_mean", "return_std", "normalized_score", "wall_s"))
@@ -73,6 +78,15 @@ def test_smoke_trial(method, task):
     if result.meta["pretrain"].get("init") != "scratch":
         assert len(result.meta["pretrain"]["weights_sha256"]) == 64
 
+
+
+@pytest.mark.parametrize("task", SUITES.get("toy").tasks)
+def test_the_common_sampler_scores_a_shared_checkpoint_alike_under_every_method(task):
+    """MixGRPO evaluates with its ODE; under the common sampler its start (the shared checkpoint, the
+    same states and noise) scores exactly what GRPO's own DDPM evaluation gives it."""
+    grpo, mix = _smoke("grpo", task).records[0], _smoke("mix_grpo", task).records[0]
+    assert (mix["eval_sampler"], grpo["eval_sampler"], mix["common_sampler"]) == ("ode", "ddpm", "ddpm")
+    assert (mix["common_score"], mix["common_return_mean"]) == (grpo["normalized_score"], grpo["return_mean"])
 
 @pytest.mark.parametrize("task", [LONGEST_TOY_TASK])
 @pytest.mark.parametrize("method", METHOD_NAMES)

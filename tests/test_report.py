@@ -273,3 +273,27 @@ def test_compute_beside_a_rank_counts_only_the_ranked_runs():
             assert g.compute[m][k] == pytest.approx(want, rel=1e-12), (m, k)
         everything = rows.groupby("task")["wall_s"].mean().mean()
         assert g.compute[m]["wall_s"] != pytest.approx(everything, rel=1e-9)
+
+
+def test_scores_rank_under_the_common_sampler_and_show_the_own_beside_it(tmp_path):
+    """A method evaluated with its own sampler (an ODE) is ranked by its family's common one (DDPM) by
+    default; `own` ranks by its own; tables written before the common columns keep their own scores."""
+    df = _toy_table()
+    ode = df["method"] == "method01"
+    df["common_sampler"], df["common_score"] = "ddpm", df["normalized_score"]
+    df["common_success_rate"], df["common_return_mean"] = df["success_rate"], df["return_mean"]
+    df.loc[ode, "eval_sampler"] = "ode"
+    df.loc[ode, "normalized_score"] = df.loc[ode, "normalized_score"] + 40  # scored higher by its own sampler
+    common, own = analyze(df, reps=REPS, seed=0), analyze(df, reps=REPS, seed=0, basis="own")
+    old = analyze(df.drop(columns=[c for c in df if c.startswith("common_")]), reps=REPS, seed=0)
+    iqm = lambda a: next(r for r in a.groups if r.group.suite == "synth").aggregates["method01"]["iqm"][0]  # noqa: E731
+    assert iqm(own) == pytest.approx(iqm(common) + 40) and iqm(old) == iqm(own)
+    rows = next(r for r in common.groups if r.group.suite == "synth").per_task
+    m1 = rows[rows["method"] == "method01"].iloc[0]
+    assert m1["eval_sampler"] != "ode" and m1["own_sampler"] == "ode"
+    assert m1["own_score"] == pytest.approx(m1["score"] + 40)
+    results = tmp_path / "results"
+    results.mkdir()
+    res.write(results, df)
+    md = generate(results, tmp_path / "report", reps=REPS, seed=0)["markdown"].read_text()
+    assert "common evaluation sampler" in md and f"ode: {m1['own_score']:.1f}" in md
