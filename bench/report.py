@@ -136,7 +136,8 @@ def provenance(df: pd.DataFrame, reps: int, seed: int, basis: str = "common") ->
         ("git revisions", ", ".join(sorted({m.get("git_rev") or "?" for m in metas})) or "?"),
         ("versions", "; ".join(f"{k} {'/'.join(sorted(v))}" for k, v in sorted(versions.items())) or "?"),
         ("hardware", "; ".join(sorted({str(m.get("hardware", "?")) for m in metas})) or "?"),
-        ("scores", SCORES[basis]),
+        ("scores", SCORES[basis] if basis == "own" or df["common_score"].notna().any() else
+         SCORES["own"] + "; these results predate the common-sampler columns"),
         ("evaluation rule", "; ".join(sorted({str(m["eval_rule"]) for m in metas if "eval_rule" in m})) or "?"),
         ("trials finished", f"{done.min()} to {done.max()}" if len(done) else "?"),
         ("statistics", f"stratified bootstrap, {reps} replicates, seed {seed}, 95% percentile intervals; "
