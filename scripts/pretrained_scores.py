@@ -58,9 +58,8 @@ def curve(job: tuple) -> list[dict]:
     return rows
 
 
-def write_outputs(rows: list[dict]) -> None:
-    """The table (mean over seeds per BC step) and the figure, from the rows."""
-    import numpy as np
+def table(rows: list[dict]) -> str:
+    """docs/results/bc-curves.md from the json's rows: per (suite, task), each family's mean over seeds."""
     import pandas as pd
 
     df = pd.DataFrame(rows)
@@ -81,8 +80,16 @@ def write_outputs(rows: list[dict]) -> None:
             lines.append(f"| {fam} | {f['seed'].nunique()} | {int(f['demos'].iloc[0])} | " + " | ".join(cells)
                          + f" | {gain} |")
         lines.append("")
-    OUT.with_suffix(".md").write_text("\n".join(lines))
+    return "\n".join(lines)
 
+
+def write_outputs(rows: list[dict]) -> None:
+    """The table and the figure (each seed's points, the families' means), from the rows."""
+    import numpy as np
+    import pandas as pd
+
+    OUT.with_suffix(".md").write_text(table(rows))
+    df = pd.DataFrame(rows)
     import matplotlib
 
     matplotlib.use("Agg")

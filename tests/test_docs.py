@@ -135,3 +135,15 @@ def test_toml_snippets_are_entries_of_the_example_packages():
         snippet = tomllib.loads(block)
         for group, entries in snippet["project"]["entry-points"].items():
             assert any(pkg["project"]["entry-points"].get(group, {}).items() >= entries.items() for pkg in packages)
+
+
+def test_bc_curve_table_is_generated_from_its_rows():
+    """docs/results/bc-curves.md is what scripts/pretrained_scores.py makes of bc-curves.json."""
+    import importlib.util
+    import json
+
+    spec = importlib.util.spec_from_file_location("pretrained_scores", ROOT / "scripts/pretrained_scores.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    rows = json.loads((ROOT / "docs/results/bc-curves.json").read_text())
+    assert (ROOT / "docs/results/bc-curves.md").read_text() == mod.table(rows)
