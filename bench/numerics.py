@@ -11,8 +11,8 @@ another machine scored 2 points apart). `pin()`, run when `bench` is imported, b
   so), so an AMD and an Intel machine can still differ in the last bits of a matrix product;
   MKL_CBWR=COMPATIBLE would make them agree but ran behaviour cloning 2-3x slower here.
 Measured on this project's AMD EPYC (AVX-512) machine (docs/reference/reliability.md): the ATen pin
-left every result bit-identical, the MKL one changed the critic methods' trials (DPPO, FPO, NCDPO,
-ReinFlow) in the last bits, the oneDNN one changes the U-Net denoiser's convolutions. Every trial
+left the results checked bit-identical, the MKL one changed some matrix products in their last bits
+(and with them four methods' toy scores), the oneDNN one changes the U-Net's convolutions. Every trial
 records `fingerprint()` and its start's weights SHA-256, so runs that differ can be told apart.
 Set DIFFRL_BENCH_NATIVE_KERNELS=1 to let torch choose; a variable already set in the environment is
 kept."""
