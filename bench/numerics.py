@@ -50,13 +50,21 @@ def _has_avx2() -> bool:
 
 
 def pin() -> None:
-    """Pin the kernels' code paths (see the module docstring); a no-op off x86-64, without AVX2, with
-    DIFFRL_BENCH_NATIVE_KERNELS=1, or once torch is loaded (its choices are made by then)."""
-    if os.environ.get(NATIVE) == "1" or "torch" in sys.modules or platform.machine() not in ("x86_64", "AMD64"):
+    """Pin the kernels' code paths (see the module docstring); a no-op off x86-64, without AVX2 or with
+    DIFFRL_BENCH_NATIVE_KERNELS=1. Once torch is loaded its choices are made: then this process and the
+    workers it starts (Ray's inherit its environment) all run unpinned, so that they agree, and a line
+    says so."""
+    if os.environ.get(NATIVE) == "1" or platform.machine() not in ("x86_64", "AMD64") or not _has_avx2():
         return
-    if _has_avx2():
-        for k, v in PINNED.items():
-            os.environ.setdefault(k, v)
+    if "torch" in sys.modules:
+        if not any(k in os.environ for k in PINNED):
+            os.environ[NATIVE] = "1"
+            print("bench: torch was imported before bench, so its kernels run as torch chose them here and in "
+                  "the workers this process starts; results can differ in their last bits from `bench run`'s "
+                  "(import bench first to pin them)", file=sys.stderr)
+        return
+    for k, v in PINNED.items():
+        os.environ.setdefault(k, v)
 
 
 def fingerprint() -> dict[str, str]:

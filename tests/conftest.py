@@ -6,6 +6,8 @@ import os
 
 import pytest
 
+import bench  # noqa: F401 - before anything loads torch: the tests run with the kernels `bench run` pins
+
 os.environ["RAY_AUTH_MODE"] = "disabled"
 
 

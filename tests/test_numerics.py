@@ -36,6 +36,26 @@ def test_a_users_own_setting_and_the_opt_out_are_kept():
     assert all(got[k] is None for k in numerics.PINNED)
 
 
+@pytest.mark.skipif(not numerics._has_avx2(), reason="the pinned paths need an x86-64 CPU with AVX2")
+def test_torch_loaded_first_leaves_this_process_and_its_workers_unpinned_alike():
+    """A process that loaded torch before bench cannot pin its own kernels: it tells its workers (which
+    inherit its environment) not to pin theirs either, so serial and Ray runs agree."""
+    child = "import bench, os; print(os.environ.get(\\'MKL_CBWR\\'))"
+    probe = ("import os, sys, subprocess, torch, bench; "
+             f"child = subprocess.run([sys.executable, '-c', '{child}'], capture_output=True, text=True).stdout; "
+             "print(os.environ.get('MKL_CBWR'), os.environ.get('DIFFRL_BENCH_NATIVE_KERNELS'), child.strip())")
+    base = {k: v for k, v in os.environ.items() if k not in numerics.PINNED and k != numerics.NATIVE}
+    out = subprocess.run([sys.executable, "-c", probe], env=base, capture_output=True, text=True, check=True)
+    assert out.stdout.split() == ["None", "1", "None"] and "imported before bench" in out.stderr
+
+
+def test_the_tests_run_with_the_pinned_kernels():
+    """conftest imports bench before torch: in-process (serial) trials run as Ray workers and `bench run` do."""
+    if numerics._has_avx2():
+        assert {k: os.environ.get(k) for k in numerics.PINNED} == numerics.PINNED
+        assert torch.backends.cpu.get_cpu_capability() == "AVX2"
+
+
 def test_fingerprint_names_the_machine_and_the_paths():
     fp = numerics.fingerprint()
     assert set(numerics.PINNED) <= set(fp) and fp["torch_build"] == torch.__version__
