@@ -22,7 +22,7 @@ OUT = Path(__file__).resolve().parent.parent / "docs" / "results" / "bc-curves"
 
 def curve(job: tuple) -> list[dict]:
     """One (suite, task, family, seed): the score of the EMA weights every `every` BC steps."""
-    suite_name, task, family, seed, steps, every, sets = job
+    suite_name, task, family, seed, steps, every, sets, label = job
     import torch
 
     torch.set_num_threads(1)
@@ -51,7 +51,7 @@ def curve(job: tuple) -> list[dict]:
                      "recipe_steps": recipe_steps, "demos": args[6], "episodes": len(rets),
                      "normalized_score": float(suite.normalized_score(task, rets, succ).mean()),
                      "success_rate": float(succ.mean()), "return_mean": float(rets.mean()),
-                     "seconds": time.perf_counter() - t0, "settings": sets})
+                     "seconds": time.perf_counter() - t0, "settings": sets, "label": label})
         print(json.dumps(rows[-1]), flush=True)
 
     bc_curve(*args[:8], every=every, score=score)
@@ -59,9 +59,11 @@ def curve(job: tuple) -> list[dict]:
 
 
 def _with_variant(df):
-    """A `variant` column: the family, and the --set overrides of its run where there are any."""
+    """A `variant` column: the family, and the --set overrides and --label of its run where it has them."""
     sets = df["settings"].map(lambda d: ", ".join(f"{k.removeprefix('policy.')}={v}" for k, v in sorted(d.items())))
-    return df.assign(variant=[f"{f} ({s})" if s else f for f, s in zip(df["family"], sets)])
+    labels = df["label"].fillna("") if "label" in df else [""] * len(df)
+    tags = [", ".join(x for x in (s, lab) if x) for s, lab in zip(sets, labels)]
+    return df.assign(variant=[f"{f} ({t})" if t else f for f, t in zip(df["family"], tags)])
 
 
 def table(rows: list[dict]) -> str:
@@ -130,6 +132,7 @@ def main() -> None:
     ap.add_argument("--every", type=int, default=5_000, help="BC steps between scores")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--set", action="append", default=[], help="policy.* overrides, as bench run's --set")
+    ap.add_argument("--label", default="", help="names these runs apart from others of the same settings")
     ap.add_argument("--tables-only", action="store_true", help="rewrite the table and figure from the json")
     a = ap.parse_args()
     path = OUT.with_suffix(".json")
@@ -139,11 +142,11 @@ def main() -> None:
         from bench.registry import SUITES
 
         sets = parse_sets(a.set)
-        done = {(r["suite"], r["task"], r["family"], r["seed"], json.dumps(r["settings"], sort_keys=True))
-                for r in rows}
-        jobs = [(s, t, f, int(seed), a.steps, a.every, sets) for s in a.suites.split(",")
+        done = {(r["suite"], r["task"], r["family"], r["seed"], json.dumps(r["settings"], sort_keys=True),
+                 r.get("label", "")) for r in rows}
+        jobs = [(s, t, f, int(seed), a.steps, a.every, sets, a.label) for s in a.suites.split(",")
                 for t in SUITES.get(s)().default_tasks for f in a.families.split(",") for seed in a.seeds.split(",")
-                if (s, t, f, int(seed), json.dumps(sets, sort_keys=True)) not in done]
+                if (s, t, f, int(seed), json.dumps(sets, sort_keys=True), a.label) not in done]
         with mp.get_context("spawn").Pool(a.workers) as pool:
             for got in pool.imap_unordered(curve, jobs):
                 rows += got
