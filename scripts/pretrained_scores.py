@@ -126,6 +126,7 @@ def write_outputs(rows: list[dict]) -> None:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--suites", default="metaworld,robosuite,gym")
+    ap.add_argument("--tasks", default="", help="tasks of one suite (default: each suite's default tasks)")
     ap.add_argument("--families", default=",".join(FAMILIES))
     ap.add_argument("--seeds", default="0,1,2")
     ap.add_argument("--steps", type=int, default=40_000, help="BC steps of each run (the curve's end)")
@@ -144,8 +145,9 @@ def main() -> None:
         sets = parse_sets(a.set)
         done = {(r["suite"], r["task"], r["family"], r["seed"], json.dumps(r["settings"], sort_keys=True),
                  r.get("label", "")) for r in rows}
-        jobs = [(s, t, f, int(seed), a.steps, a.every, sets, a.label) for s in a.suites.split(",")
-                for t in SUITES.get(s)().default_tasks for f in a.families.split(",") for seed in a.seeds.split(",")
+        tasks = {s: a.tasks.split(",") if a.tasks else list(SUITES.get(s)().default_tasks) for s in a.suites.split(",")}
+        jobs = [(s, t, f, int(seed), a.steps, a.every, sets, a.label) for s in tasks for t in tasks[s]
+                for f in a.families.split(",") for seed in a.seeds.split(",")
                 if (s, t, f, int(seed), json.dumps(sets, sort_keys=True), a.label) not in done]
         with mp.get_context("spawn").Pool(a.workers) as pool:
             for got in pool.imap_unordered(curve, jobs):
