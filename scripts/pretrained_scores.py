@@ -105,18 +105,19 @@ def write_outputs(rows: list[dict]) -> None:
     import matplotlib.pyplot as plt
 
     cells = sorted(df.groupby(["suite", "task"]).groups)
+    colors = {v: plt.get_cmap("tab10")(i % 10) for i, v in enumerate(sorted(df["variant"].unique()))}
     fig, axes = plt.subplots(1, len(cells), figsize=(4.2 * len(cells), 3.4), squeeze=False)
     for ax, (suite, task) in zip(axes[0], cells):
         g = df[(df["suite"] == suite) & (df["task"] == task)]
         for fam, f in g.groupby("variant", sort=True):
             mean = f.groupby("bc_steps")["normalized_score"].mean()
-            line, = ax.plot(mean.index, mean.to_numpy(), marker="o", label=fam)
-            ax.scatter(f["bc_steps"], f["normalized_score"], s=8, alpha=0.4, color=line.get_color())
+            ax.plot(mean.index, mean.to_numpy(), marker="o", label=fam, color=colors[fam])
+            ax.scatter(f["bc_steps"], f["normalized_score"], s=8, alpha=0.4, color=colors[fam])
         ax.axvline(int(g["recipe_steps"].iloc[0]), color="grey", ls=":", lw=1)
         ax.set(title=f"{suite} / {task}", xlabel="BC steps", ylim=(min(0, np.floor(g["normalized_score"].min())),
                                                                   max(100, g["normalized_score"].max())))
+        ax.legend(fontsize=7, loc="lower right")
     axes[0][0].set_ylabel("normalized score at env step 0")
-    axes[0][-1].legend(fontsize=8)
     fig.tight_layout()
     fig_dir = OUT.parent / "figures"
     fig_dir.mkdir(parents=True, exist_ok=True)
