@@ -29,24 +29,25 @@ NATIVE = "DIFFRL_BENCH_NATIVE_KERNELS"
 
 
 @cache
-def cpu_model() -> str:
-    """The CPU's model name ('' where the platform does not say)."""
+def _cpuinfo(field: str) -> str:
+    """The first `field` line's value in /proc/cpuinfo ('' where there is none)."""
     try:
         with open("/proc/cpuinfo") as fh:
             for line in fh:
-                if line.startswith("model name"):
+                if line.startswith(field):
                     return line.split(":", 1)[1].strip()
     except OSError:
         pass
-    return platform.processor()
+    return ""
+
+
+def cpu_model() -> str:
+    """The CPU's model name ('' where the platform does not say)."""
+    return _cpuinfo("model name") or platform.processor()
 
 
 def _has_avx2() -> bool:
-    try:
-        with open("/proc/cpuinfo") as fh:
-            return any(line.startswith("flags") and " avx2" in line for line in fh)
-    except OSError:
-        return False
+    return "avx2" in _cpuinfo("flags").split()
 
 
 def pin() -> None:

@@ -39,14 +39,12 @@ def curve(job: tuple) -> list[dict]:
     recipe_steps, args[5] = args[5], steps
     parts = EvalParts(EVAL_SAMPLER if family == "diffusion" else None)
     rows, t0 = [], time.perf_counter()
+    # one evaluator for every point, as a trial keeps one: each run resets to the same states and noise
+    ev = Evaluator(suite, task, env_spec, plan.budget.eval_episodes, seed)
 
     def score(step, policy, normalizer):
-        ev = Evaluator(suite, task, env_spec, plan.budget.eval_episodes, seed)
-        try:
-            rets, succ, _ = ev.run(normalizer, lambda o: act_with(policy, parts, o, ev.generator,
-                                                                  env_spec.eval_deterministic))
-        finally:
-            ev.close()
+        rets, succ, _ = ev.run(normalizer, lambda o: act_with(policy, parts, o, ev.generator,
+                                                              env_spec.eval_deterministic))
         rows.append({"suite": suite_name, "task": task, "family": family, "seed": seed, "bc_steps": step,
                      "recipe_steps": recipe_steps, "demos": args[6], "episodes": len(rets),
                      "normalized_score": float(suite.normalized_score(task, rets, succ).mean()),
@@ -54,7 +52,10 @@ def curve(job: tuple) -> list[dict]:
                      "seconds": time.perf_counter() - t0, "settings": sets, "label": label})
         print(json.dumps(rows[-1]), flush=True)
 
-    bc_curve(*args[:8], every=every, score=score)
+    try:
+        bc_curve(*args[:8], every=every, score=score)
+    finally:
+        ev.close()
     return rows
 
 

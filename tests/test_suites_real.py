@@ -149,7 +149,12 @@ def test_evaluation_states_are_disjoint_from_training_and_demonstration_states(n
     try:
         train_starts = [train_env.reset(np.array([k]))[0] for k in range(50)] + [ep.observations[0] for ep in demos]
         fresh = train_env.reset()[0]  # a fresh reset draws its own id below EVAL_STATE_BASE
-        eval_starts = [eval_env.reset(np.array([k]))[0] for k in ids]
+        eval_starts, goals = [], []  # goals: Meta-World's (target position, task's rand_vec) per start
+        for k in ids:
+            eval_starts.append(eval_env.reset(np.array([k]))[0])
+            if name == "metaworld":
+                env = eval_env.envs[0].unwrapped
+                goals.append((env._target_pos.copy(), env._last_rand_vec.tolist()))
     finally:
         train_env.close(), eval_env.close()
     train = np.stack(train_starts + [fresh])
@@ -164,13 +169,8 @@ def test_evaluation_states_are_disjoint_from_training_and_demonstration_states(n
         train_goals, eval_goals = np.round(train[:, 36:39], 6), np.round(np.stack(eval_starts)[:, 36:39], 6)
         assert not {tuple(g) for g in train_goals} & {tuple(g) for g in eval_goals}
         assert (np.abs(eval_goals).sum(axis=1) > 0).all()  # not hidden (ML1's own tasks zero it)
-        eval_env = suite.make_eval_env(task, 1, seed=4)
-        try:
-            for k in ids[:5]:
-                obs, env = eval_env.reset(np.array([k]))[0], eval_env.envs[0].unwrapped
-                assert np.allclose(obs[36:39], env._target_pos) and env._last_rand_vec.tolist() in held_out
-        finally:
-            eval_env.close()
+        for obs, (target, rand_vec) in zip(eval_starts, goals):
+            assert np.allclose(obs[36:39], target) and rand_vec in held_out
 
 
 @pytest.mark.parametrize("name", list(CASES))
