@@ -32,22 +32,25 @@ FORMAT = 1
 @dataclass
 class EvalParts:
     """How a method's policy acts in evaluation: the diffusion sampler (None for Gaussian and flow policies,
-    which act through their own `sample`) and, for DPPO, the frozen pretrained network that runs the first
-    n_frozen denoising steps."""
+    which act through their own `sample`); for DPPO, the frozen pretrained network that runs the first
+    n_frozen denoising steps; for DSRL, the noise policy that chooses each chain's initial noise
+    (a `bench.policies.sac.NoiseSteer`)."""
 
     sampler: SamplerConfig | None
     frozen: torch.nn.Module | None = None
     n_frozen: int = 0
+    steer: torch.nn.Module | None = None  # DSRL: obs -> the initial noise of the (frozen) sampler
 
 
 def act_with(policy, parts: EvalParts, obs: torch.Tensor, generator: torch.Generator | None,
              deterministic: bool = True) -> torch.Tensor:
     """Evaluation action chunks (B, Ta, Da), normalized, for normalized obs (B, obs_dim): the one code path
     behind `Method.act` and exported policies, so a reloaded policy draws exactly the same actions."""
+    noise = {} if parts.steer is None else {"init_noise": parts.steer(obs)}
     if parts.sampler is not None:
         return policy.sample(obs, parts.sampler, train=False, generator=generator, frozen=parts.frozen,
-                             n_frozen=parts.n_frozen).actions
-    return policy.sample(obs, generator, deterministic)[0]
+                             n_frozen=parts.n_frozen, **noise).actions
+    return policy.sample(obs, generator, deterministic, **noise)[0]
 
 
 def _typed(cls, d: dict[str, Any]):
@@ -65,6 +68,8 @@ def policy_blob(family: str, policy, normalizer: Normalizer, parts: EvalParts, p
             "weights": policy.state_dict(), "normalizer": normalizer.state_dict(),
             "sampler": None if parts.sampler is None else asdict(parts.sampler),
             "frozen": None if parts.frozen is None else parts.frozen.state_dict(), "n_frozen": parts.n_frozen,
+            **({} if parts.steer is None else {"steer": {"spec": parts.steer.spec,
+                                                         "weights": parts.steer.state_dict()}}),
             "deterministic": deterministic, "raw_spec": asdict(env_spec), "provenance": provenance}
 
 
@@ -156,7 +161,14 @@ class LoadedPolicy:
             frozen = self.policy.frozen_copy()
             frozen.load_state_dict(blob["frozen"])
         sampler = None if blob["sampler"] is None else _typed(SamplerConfig, blob["sampler"])
-        self.parts = EvalParts(sampler, frozen, int(blob["n_frozen"]))
+        steer = None
+        if blob.get("steer") is not None:
+            from bench.policies.sac import NoiseSteer
+
+            steer = NoiseSteer.from_spec(blob["steer"]["spec"])
+            steer.load_state_dict(blob["steer"]["weights"])
+            steer.eval()
+        self.parts = EvalParts(sampler, frozen, int(blob["n_frozen"]), steer)
         n_obs, n_act = len(blob["normalizer"]["obs_low"]), len(blob["normalizer"]["act_low"])
         self.normalizer = Normalizer(np.zeros(n_obs), np.ones(n_obs), np.zeros(n_act), np.ones(n_act))
         self.normalizer.load_state_dict(blob["normalizer"])

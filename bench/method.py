@@ -126,6 +126,8 @@ class Method(ABC):
     # config fields added after results were published: {name: default}. Left out of config hashes while at
     # their default, so a new option does not change the id of trials that never used it.
     later_defaults: ClassVar[dict[str, Any]] = {}
+    # {config field: (low, high)}: the range a value must lie in (inclusive), checked before any trial runs
+    config_ranges: ClassVar[dict[str, tuple[float, float]]] = {}
 
     def __init__(self, cfg: Any, ctx: TrialContext):
         self.cfg, self.ctx = cfg, ctx

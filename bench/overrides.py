@@ -134,7 +134,12 @@ def validate_spec(spec: TrialSpec) -> None:
     suite.resolve_tasks(spec.task)
     m_over, p_over = split_overrides(dict(spec.overrides), spec.method)
     method_cls = METHODS.get(spec.method)
-    resolve_config(method_cls, suite, resolve_budget(suite, spec.budget, dict(spec.overrides)), m_over)
+    cfg = resolve_config(method_cls, suite, resolve_budget(suite, spec.budget, dict(spec.overrides)), m_over)
+    for name, (low, high) in method_cls.config_ranges.items():
+        value = getattr(cfg, name)
+        if not low <= value <= high:
+            raise UserError(f"{spec.method}: {name}={value} is outside its range [{low:g}, {high:g}]; "
+                            f"set it with --set {spec.method}.{name}=<value in range>")
     policy_settings(suite, spec.task, p_over)
     if method_cls.needs_group_resets and not suite.supports_group_resets:
         raise UserError(f"method {spec.method!r} needs identical-state group resets, which suite {spec.suite!r} lacks")

@@ -76,6 +76,9 @@ class SamplerConfig:
     logprob_clip: tuple[float, float] = (-5.0, 2.0)  # per element
     logprob_reduce: Literal["mean", "sum"] = "mean"  # over (act_steps x act_dim)
     ddim_eps: Literal["from_x0", "raw"] = "from_x0"  # ddim / ode direction term (`ddim_step`'s eps_from_x0)
+    # which S of the K timesteps a skipping sampler visits: rounded linspace from K - 1, or DPPO's
+    # "leading" DDIM grid (step ratio r = K // S: t = (S - 1) r, ..., r, 0; DSRL's base sampler)
+    spacing: Literal["linspace", "leading"] = "linspace"
 
 
 @dataclass
@@ -144,6 +147,8 @@ class DiffusionPolicy(nn.Module):
             raise ValueError("ddpm sampling cannot skip steps; use kind='ddim'")
         if S == self.K:
             return torch.arange(self.K - 1, -2, -1)
+        if sc.spacing == "leading":
+            return torch.as_tensor([*range((S - 1) * (self.K // S), -1, -(self.K // S)), -1])
         ts = np.round(np.linspace(self.K - 1, -1, S + 1)).astype(np.int64)
         return torch.as_tensor(ts)
 

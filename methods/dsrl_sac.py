@@ -1,0 +1,73 @@
+"""DSRL-SAC (Wagenmaker et al. 2025): plain SAC whose action is the initial noise w of the frozen
+diffusion policy's deterministic DDIM sampler. The env the SAC agent sees steps the base policy from w;
+the critic Q(s, w / bound) learns in noise space from replayed noises, so no update runs the base
+policy (cheaper than DSRL-NA, less sample-efficient by the paper's account).
+
+Everything else is DSRL-NA's (methods/dsrl.py): the noise actor, the base sampler, the schedule; the
+noise box is the reference's `action_magnitude` 1.5, and the warm-up draws w ~ N(0, I) clipped to it.
+"""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass
+
+import torch
+
+from bench import QEnsemble, ensemble_mse, register_method, td_target
+from bench.policies.sac import combine_q, polyak
+from methods.dsrl import DSRL, DSRLConfig
+
+
+@dataclass(frozen=True)
+class DSRLSACConfig(DSRLConfig):
+    noise_bound: float = 1.5  # train.action_magnitude
+    buffer_size: int = 20_000_000
+    noise_critic_steps: int = 0  # no noise critic to distil
+
+
+@register_method("dsrl_sac")
+class DSRLSAC(DSRL):
+    Config = DSRLSACConfig
+
+    def build_critics(self, obs_dim, n_noise):
+        cfg = self.cfg
+        self.critic = QEnsemble(obs_dim, n_noise, cfg.n_critics, cfg.net_dims, cfg.activation, cfg.layer_norm)
+        self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
+        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.lr)
+
+    def stored_shape(self):
+        return self.shape  # the noise, scaled to [-1, 1] (SB3 stores scaled actions)
+
+    def store(self, chunk, noise):
+        return noise / self.cfg.noise_bound
+
+    def warmup_step(self, obs):
+        w = torch.randn(obs.shape[0], *self.shape, generator=self.ctx.generator)
+        w = w.clamp(-self.cfg.noise_bound, self.cfg.noise_bound)
+        chunk = self.denoise(obs, w)
+        return chunk, self.store(chunk, w)
+
+    def update(self, b):
+        cfg = self.cfg
+        w_pi, logp = self.draw_noise(b.obs)
+        alpha, alpha_loss = self.alpha_step(logp)
+        with torch.no_grad():
+            w_next, logp_next = self.draw_noise(b.next_obs)
+            next_q = combine_q(self.critic_target(b.next_obs, w_next / cfg.noise_bound), cfg.combine)
+            y = td_target(b.reward, b.terminated, cfg.gamma, next_q - alpha * logp_next)
+        q = self.critic(b.obs, b.act)
+        critic_loss = ensemble_mse(q, y)
+        self.critic_opt.zero_grad()
+        critic_loss.backward()
+        self.critic_opt.step()
+        actor_loss = (alpha * logp - combine_q(self.critic(b.obs, w_pi / cfg.noise_bound), cfg.combine)).mean()
+        self.actor_opt.zero_grad()
+        actor_loss.backward()
+        self.actor_opt.step()
+        polyak(self.critic_target, self.critic, cfg.tau)
+        return {"critic_loss": critic_loss.item(), "actor_loss": actor_loss.item(), "alpha": alpha.item(),
+                "alpha_loss": alpha_loss, "entropy": -logp.mean().item(), "q": q.mean().item()}
+
+    def after_updates(self, n):
+        return {}
