@@ -3,7 +3,7 @@ gradient updates on replayed batches. SAC, DSRL (both variants), QSM and RSM are
 file holds only what it stores, how it acts and its update. One iteration (`train_iteration`):
 
     batch = collect n_steps chunk steps from n_envs envs                         (T, N, ...)
-            with `warmup_step` until learning_starts transitions are held, then `explore_step`
+            with `warmup_step` until learning_starts transitions were added, then `explore_step`
     replay <- (obs, stored action, summed chunk reward, next obs, terminated) for each of T * N rows
     once warm-up is over: owed += utd * transitions added; run floor(owed) times
         stats = update(replay.sample(batch_size))      one gradient step of every network it trains
@@ -76,12 +76,16 @@ class OffPolicyMethod(Method):
         """Called after an iteration's n >= 1 updates -> extra stats (DSRL distils its noise critic here)."""
         return {}
 
+    def warming_up(self) -> bool:
+        """Whether the next iteration still collects with the warm-up policy and runs no update."""
+        return self.replay.added < self.cfg.learning_starts
+
     def policy_nfe(self) -> int:
         return self.ctx.policy.nfe
 
     def train_iteration(self) -> dict[str, float]:
         cfg, counters = self.cfg, self.ctx.counters
-        warm = self.replay.added < cfg.learning_starts
+        warm = self.warming_up()
         nfe0 = self.policy_nfe()
         step = self.warmup_step if warm else self.explore_step
         batch = self.collector.collect(lambda o: _as_extras(step(o)), cfg.n_steps)

@@ -41,13 +41,16 @@ def env_ceiling(suite, task: str, n_envs: int, seconds: float = 2.0, seed: int =
 def method_throughput(spec: TrialSpec, iterations: int = 2, warmup: int = 1) -> dict[str, Any]:
     """Fine-tuning throughput of one method after `warmup` iterations: env steps/s, wall-clock split
     by phase, NFE per env step, peak RSS of this process. Steady state: with warmup > 0 the method's
-    critic-only warm-up iterations (critic_warmup_iters, e.g. DPPO's manipulation preset) are
-    warm-up too, so every measured iteration updates the policy."""
+    critic-only warm-up iterations (critic_warmup_iters, e.g. DPPO's manipulation preset) and an
+    off-policy method's replay warm-up (learning_starts) are warm-up too, so every measured iteration
+    updates the policy."""
     torch.set_num_threads(spec.threads)
     method, ctx = build_method(spec)
     if warmup:
         warmup = max(warmup, 1 + getattr(method.cfg, "critic_warmup_iters", 0))
     for _ in range(warmup):
+        method.train_iteration()
+    while getattr(method, "warming_up", lambda: False)():  # off-policy: until its updates run
         method.train_iteration()
     steps0, nfe0, before, t0 = ctx.counters.env_steps, ctx.policy.nfe, timing.snapshot(), time.perf_counter()
     for _ in range(iterations):

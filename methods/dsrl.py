@@ -37,10 +37,13 @@ from bench.policies.sac import NoiseSteer, combine_q, polyak
 
 @dataclass(frozen=True)
 class DSRLConfig:
-    # defaults: cfg/gym/dsrl_hopper.yaml; the manipulation preset takes cfg/robomimic/dsrl_can.yaml's
+    # defaults: cfg/gym/dsrl_hopper.yaml, but for the update schedule (docs/reference/methods.md): a round
+    # of 20 updates and 10 distillation steps (the reference's train call) every 10 chunk steps of the 4
+    # envs, not every 2 (gym) or every 1 (robomimic): utd 0.5 instead of 2.5 / 5.0, which on 2 CPU cores
+    # would take 4-8 hours per quick trial. The reference: --set dsrl.n_steps=2 --set dsrl.utd=2.5
     n_envs: int = 4
-    n_steps: int = 2  # chunk steps per env between update rounds (train_freq)
-    utd: float = 2.5  # gradient updates per transition: the reference's utd 20 per 2 x 4 transitions
+    n_steps: int = 10  # chunk steps per env between update rounds (train_freq; the reference's 2)
+    utd: float = 0.5  # gradient updates per transition (the reference's 2.5: 20 per 2 x 4 transitions)
     noise_critic_steps: int = 10  # Q^W distillation steps after each round
     batch_size: int = 256
     buffer_size: int = 10_000_000  # transitions
@@ -67,11 +70,11 @@ class DSRL(OffPolicyMethod):
     eval_sampler = "ode"  # the base policy's DDIM (eta = 0) from the steered noise
     transient = (*OffPolicyMethod.transient, "base_sampler", "steer", "shape")
     presets = {
-        # dsrl_can.yaml: train_freq 1, utd 20 per 4 transitions, 6,004 warm-up transitions, 8 DDIM steps; its
-        # 3 x 2048 networks are one --set away (net_dims=2048,2048,2048), see the docs for their cost
-        "manipulation": {"n_steps": 1, "utd": 5.0, "learning_starts": 6_004, "ddim_steps": 8,
-                         "net_dims": (256, 256, 256)},
-        "toy": {"learning_starts": 64, "utd": 0.5, "noise_critic_steps": 2, "net_dims": (64, 64)},
+        # dsrl_can.yaml: 6,004 warm-up transitions, 8 DDIM steps; its schedule (train_freq 1, utd 20 per 4
+        # transitions: n_steps=1, utd=5) and 3 x 2048 networks are one --set away, see the docs for their cost
+        "manipulation": {"learning_starts": 6_004, "ddim_steps": 8, "net_dims": (256, 256, 256)},
+        # toy bandit episodes are one env step: a quick budget is 40,000 transitions
+        "toy": {"learning_starts": 64, "utd": 0.1, "noise_critic_steps": 2, "net_dims": (64, 64)},
     }
     config_ranges = {"noise_bound": (0.1, 10.0), "utd": (1e-3, 100.0), "ddim_steps": (1, 1000)}
 

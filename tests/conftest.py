@@ -31,7 +31,7 @@ def bench_cache(tmp_path_factory):
 # docs. The whole suite (CI) runs everything.
 FAST_MODULES = {"test_advantage", "test_stats", "test_config", "test_imports", "test_docs", "test_reference_defaults",
                 "test_diffusion", "test_flow", "test_dlpo_ncdpo", "test_grpo_family", "test_leaderboard_tables",
-                "test_numerics", "test_pretrain_recipe"}
+                "test_numerics", "test_pretrain_recipe", "test_offpolicy"}
 
 
 def pytest_collection_modifyitems(config, items):

@@ -78,12 +78,13 @@ def test_updates_start_after_warmup_and_run_utd_per_transition(method):
     m, ctx = build_method(TrialSpec("toy", "reach", method, 0, "smoke"))
     cfg, per_iter = m.cfg, m.cfg.n_envs * m.cfg.n_steps
     expected = owed = 0.0
-    for _ in range(12):
+    while ctx.counters.env_steps < ctx.budget.env_steps:
         held = m.replay.added
         m.train_iteration()
-        assert m.replay.added == held + per_iter
+        added = m.replay.added - held
+        assert 0 < added <= per_iter  # fewer only where the budget's end cuts the collection short
         if m.replay.added >= cfg.learning_starts:
-            owed += cfg.utd * per_iter
+            owed += cfg.utd * added
             expected += math.floor(owed)
             owed -= math.floor(owed)
         assert ctx.counters.grad_steps == expected == m.updates
