@@ -95,12 +95,13 @@ class DSRL(OffPolicyMethod):
         self.start_replay(self.stored_shape())
 
     def build_critics(self, obs_dim: int, n_noise: int) -> None:
-        """Q^A(s, executed chunk) with its Polyak target, Q^W(s, w / bound) without one."""
+        """The TD critic (here Q^A over the executed chunk) with its Polyak target, and Q^W(s, w / bound)
+        without one."""
         cfg, net = self.cfg, (self.cfg.net_dims, self.cfg.activation, self.cfg.layer_norm)
-        self.q_action = QEnsemble(obs_dim, self.n_exec, cfg.n_critics, *net)
-        self.q_action_target = copy.deepcopy(self.q_action).requires_grad_(False)
+        self.critic = QEnsemble(obs_dim, self.n_exec, cfg.n_critics, *net)
+        self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
         self.q_noise = QEnsemble(obs_dim, n_noise, cfg.n_critics, *net)
-        self.q_action_opt = torch.optim.Adam(self.q_action.parameters(), lr=cfg.lr)
+        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.lr)
         self.q_noise_opt = torch.optim.Adam(self.q_noise.parameters(), lr=cfg.lr)
 
     # -- the frozen base policy, steered ------------------------------------------------------------
@@ -155,26 +156,34 @@ class DSRL(OffPolicyMethod):
         self.alpha_opt.step()
         return alpha, loss.item()
 
+    def next_q(self, next_obs: torch.Tensor, w_next: torch.Tensor) -> torch.Tensor:
+        """The target critic at (s', w') -> (n, B): DSRL-NA reads it at the denoised chunk DDIM(s', w')."""
+        return self.critic_target(next_obs, self.executed(self.denoise(next_obs, w_next)))
+
+    def noise_critic(self) -> QEnsemble:
+        """The critic the noise actor maximizes: Q^W (DSRL-NA's distilled one)."""
+        return self.q_noise
+
     def update(self, b):
         cfg = self.cfg
         w_pi, logp = self.draw_noise(b.obs)
         alpha, alpha_loss = self.alpha_step(logp)
         with torch.no_grad():
             w_next, logp_next = self.draw_noise(b.next_obs)
-            a_next = self.executed(self.denoise(b.next_obs, w_next))
-            next_q = combine_q(self.q_action_target(b.next_obs, a_next), cfg.combine) - alpha * logp_next
-            y = td_target(b.reward, b.terminated, cfg.gamma, next_q)
-        q = self.q_action(b.obs, b.act)
+            next_v = combine_q(self.next_q(b.next_obs, w_next), cfg.combine) - alpha * logp_next
+            y = td_target(b.reward, b.terminated, cfg.gamma, next_v)
+        q = self.critic(b.obs, b.act)
         critic_loss = ensemble_mse(q, y)
-        self.q_action_opt.zero_grad()
+        self.critic_opt.zero_grad()
         critic_loss.backward()
-        self.q_action_opt.step()
-        # the noise critic sees w / bound, in [-1, 1] (SB3's scale_action)
-        actor_loss = (alpha * logp - combine_q(self.q_noise(b.obs, w_pi / cfg.noise_bound), cfg.combine)).mean()
+        self.critic_opt.step()
+        # noise critics see w / bound, in [-1, 1] (SB3's scale_action)
+        q_pi = self.noise_critic()(b.obs, w_pi / cfg.noise_bound)
+        actor_loss = (alpha * logp - combine_q(q_pi, cfg.combine)).mean()
         self.actor_opt.zero_grad()
         actor_loss.backward()
         self.actor_opt.step()
-        polyak(self.q_action_target, self.q_action, cfg.tau)
+        polyak(self.critic_target, self.critic, cfg.tau)
         return {"critic_loss": critic_loss.item(), "actor_loss": actor_loss.item(), "alpha": alpha.item(),
                 "alpha_loss": alpha_loss, "entropy": -logp.mean().item(), "q": q.mean().item()}
 
@@ -185,7 +194,7 @@ class DSRL(OffPolicyMethod):
             obs = self.replay.states(self.cfg.batch_size, self.ctx.generator)
             w = torch.randn(obs.shape[0], *self.shape, generator=self.ctx.generator)
             with torch.no_grad():
-                target = self.q_action(obs, self.executed(self.denoise(obs, w)))
+                target = self.critic(obs, self.executed(self.denoise(obs, w)))
             loss = ensemble_mse(self.q_noise(obs, w / self.cfg.noise_bound), target)
             self.q_noise_opt.zero_grad()
             loss.backward()

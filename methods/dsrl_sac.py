@@ -14,8 +14,7 @@ from dataclasses import dataclass
 
 import torch
 
-from bench import QEnsemble, ensemble_mse, register_method, td_target
-from bench.policies.sac import combine_q, polyak
+from bench import QEnsemble, register_method
 from methods.dsrl import DSRL, DSRLConfig
 
 
@@ -29,6 +28,7 @@ class DSRLSACConfig(DSRLConfig):
 @register_method("dsrl_sac")
 class DSRLSAC(DSRL):
     Config = DSRLSACConfig
+    presets = {k: {f: v for f, v in p.items() if f != "noise_critic_steps"} for k, p in DSRL.presets.items()}
 
     def build_critics(self, obs_dim, n_noise):
         cfg = self.cfg
@@ -48,26 +48,11 @@ class DSRLSAC(DSRL):
         chunk = self.denoise(obs, w)
         return chunk, self.store(chunk, w)
 
-    def update(self, b):
-        cfg = self.cfg
-        w_pi, logp = self.draw_noise(b.obs)
-        alpha, alpha_loss = self.alpha_step(logp)
-        with torch.no_grad():
-            w_next, logp_next = self.draw_noise(b.next_obs)
-            next_q = combine_q(self.critic_target(b.next_obs, w_next / cfg.noise_bound), cfg.combine)
-            y = td_target(b.reward, b.terminated, cfg.gamma, next_q - alpha * logp_next)
-        q = self.critic(b.obs, b.act)
-        critic_loss = ensemble_mse(q, y)
-        self.critic_opt.zero_grad()
-        critic_loss.backward()
-        self.critic_opt.step()
-        actor_loss = (alpha * logp - combine_q(self.critic(b.obs, w_pi / cfg.noise_bound), cfg.combine)).mean()
-        self.actor_opt.zero_grad()
-        actor_loss.backward()
-        self.actor_opt.step()
-        polyak(self.critic_target, self.critic, cfg.tau)
-        return {"critic_loss": critic_loss.item(), "actor_loss": actor_loss.item(), "alpha": alpha.item(),
-                "alpha_loss": alpha_loss, "entropy": -logp.mean().item(), "q": q.mean().item()}
+    def next_q(self, next_obs, w_next):
+        return self.critic_target(next_obs, w_next / self.cfg.noise_bound)
+
+    def noise_critic(self):
+        return self.critic
 
     def after_updates(self, n):
-        return {}
+        return {}  # no noise critic to distil
