@@ -21,6 +21,7 @@ _API = {
     "ReplayBuffer": "bench.replay", "ReplayBatch": "bench.replay", "QEnsemble": "bench.policies.sac",
     "SquashedGaussian": "bench.policies.sac", "Temperature": "bench.policies.sac", "polyak": "bench.policies.sac",
     "td_target": "bench.offpolicy", "ensemble_mse": "bench.offpolicy", "combine_q": "bench.policies.sac",
+    "squashed_sample": "bench.policies.sac", "NoiseSteer": "bench.policies.sac",
     "Critic": "bench.policies.nets", "RunningReturnStd": "bench.advantage",
     "normalize": "bench.updates", "minibatches": "bench.updates", "optimizer_step": "bench.updates",
     "group_rollout": "bench.groups", "chain_step_loss": "bench.updates",

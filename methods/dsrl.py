@@ -23,16 +23,18 @@ import torch
 
 from bench import (
     EvalParts,
+    NoiseSteer,
     OffPolicyMethod,
     QEnsemble,
     SamplerConfig,
     SquashedGaussian,
     Temperature,
+    combine_q,
     ensemble_mse,
+    polyak,
     register_method,
     td_target,
 )
-from bench.policies.sac import NoiseSteer, combine_q, polyak
 
 
 @dataclass(frozen=True)

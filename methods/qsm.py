@@ -22,8 +22,7 @@ from dataclasses import dataclass
 
 import torch
 
-from bench import OffPolicyMethod, QEnsemble, SamplerConfig, register_method, td_target
-from bench.policies.sac import polyak
+from bench import OffPolicyMethod, QEnsemble, SamplerConfig, polyak, register_method, td_target
 
 
 @dataclass(frozen=True)

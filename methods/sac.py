@@ -21,8 +21,17 @@ from typing import Literal
 
 import torch
 
-from bench import OffPolicyMethod, QEnsemble, Temperature, ensemble_mse, register_method, td_target
-from bench.policies.sac import combine_q, polyak, squashed_sample
+from bench import (
+    OffPolicyMethod,
+    QEnsemble,
+    Temperature,
+    combine_q,
+    ensemble_mse,
+    polyak,
+    register_method,
+    squashed_sample,
+    td_target,
+)
 
 
 @dataclass(frozen=True)
