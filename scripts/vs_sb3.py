@@ -291,6 +291,7 @@ def main() -> None:
     ap.add_argument("--seeds", default="0,1,2")
     ap.add_argument("--out", default="docs/notes/")
     ap.add_argument("--report-only", action="store_true", help="rebuild csv/png/md from the saved json")
+    ap.add_argument("--resume", action="store_true", help="keep the saved json's finished runs of this command")
     args = ap.parse_args()
     algo = ALGOS[args.algo]
     args.steps = args.steps or algo.milestones[-1]
@@ -307,8 +308,14 @@ def main() -> None:
             "seeds": [int(s) for s in args.seeds.split(",")],
             "eval_seeds": [int(derive_seed(SUITE, TASK, "eval") + i) for i in range(EVAL_EPISODES)],
             "versions": {**versions(), "stable-baselines3": __import__("stable_baselines3").__version__}, "runs": []}
+    if path.exists() and args.resume:  # keep the runs of the same command that finished
+        kept = json.loads(path.read_text())
+        if (kept.get("algo", "ppo"), kept["steps"]) == (args.algo, args.steps):
+            data["runs"] = [r for r in kept["runs"] if r["seed"] in data["seeds"]]
     for seed in data["seeds"]:  # interleaved, so a partial sweep compares like with like
         for impl in ("ours", "sb3"):
+            if any((r["impl"], r["seed"]) == (impl, seed) for r in data["runs"]):
+                continue
             print(f"== {impl} seed {seed}: {args.steps} env steps", flush=True)
             run = {"impl": impl, "seed": seed, **(run_ours if impl == "ours" else run_sb3)(algo, seed, args.steps)}
             print(f"== {impl} seed {seed}: return {run['rows'][-1]['return_mean']:.0f} at "

@@ -73,9 +73,14 @@ def _make(env_id: str):
 
 
 def _policy_actions(model, obs: np.ndarray, rng: np.random.Generator | None) -> np.ndarray:
-    """Batched SB3 Gaussian policy: the mean (deterministic) or mean + scaled std * N(0, 1) from `rng`."""
+    """Batched SB3 Gaussian policy: the mean (deterministic) or mean + scaled std * N(0, 1) from `rng`.
+    A SAC policy (no action distribution to read) acts deterministically only: tanh of its mean."""
     import torch
 
+    if not hasattr(model.policy, "get_distribution"):
+        if rng is not None:
+            raise ValueError("stochastic actions are read from a policy's distribution; this one has none")
+        return np.clip(model.predict(obs, deterministic=True)[0].astype(np.float64), -1.0, 1.0)
     with torch.no_grad():
         dist = model.policy.get_distribution(torch.as_tensor(obs, dtype=torch.float32)).distribution
         a = dist.mean.numpy().astype(np.float64)
