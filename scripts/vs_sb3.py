@@ -197,8 +197,7 @@ def run_sb3(algo: Algo, seed: int, steps: int) -> dict:
                 **{k: getattr(p, k) for k in pol.split() if hasattr(p, k)},
                 **({"clip": model.clip_range(1), "activation": p.activation_fn.__name__} if algo.sb3 == "PPO" else {}),
                 "n_params": sum(q.numel() for q in p.parameters()),
-                "adam_eps": sorted({o.defaults["eps"] for o in (p.optimizer,) if hasattr(p, "optimizer")}
-                                   or {p.actor.optimizer.defaults["eps"]})}
+                "adam_eps": (getattr(p, "optimizer", None) or p.actor.optimizer).defaults["eps"]}
     return {"rows": rows, "wall_s": time.perf_counter() - t0, "eval_s": t_eval, "settings": settings}
 
 
