@@ -88,6 +88,15 @@ def test_the_common_sampler_scores_a_shared_checkpoint_alike_under_every_method(
     assert (mix["eval_sampler"], grpo["eval_sampler"], mix["common_sampler"]) == ("ode", "ddpm", "ddpm")
     assert (mix["common_score"], mix["common_return_mean"]) == (grpo["normalized_score"], grpo["return_mean"])
 
+@pytest.mark.parametrize("task", SUITES.get("toy").tasks)
+@pytest.mark.parametrize(("method", "peer"), [("sac", "gaussian_ppo"), ("qsm", "grpo")])
+def test_an_off_policy_method_starts_from_the_shared_checkpoint_as_its_on_policy_peer(method, peer, task):
+    """SAC's actor is the BC Gaussian (its deterministic action the BC mean) and QSM's the BC denoiser: their
+    step-0 evaluations are their on-policy peers', to the bit."""
+    a, b = _smoke(method, task).records[0], _smoke(peer, task).records[0]
+    assert (a["normalized_score"], a["return_mean"]) == (b["normalized_score"], b["return_mean"])
+
+
 @pytest.mark.parametrize("task", [LONGEST_TOY_TASK])
 @pytest.mark.parametrize("method", METHOD_NAMES)
 def test_trial_deterministic(method, task, tmp_path, monkeypatch):
