@@ -147,3 +147,33 @@ def test_bc_curve_table_is_generated_from_its_rows():
     spec.loader.exec_module(mod)
     rows = json.loads((ROOT / "docs/results/bc-curves.json").read_text())
     assert (ROOT / "docs/results/bc-curves.md").read_text() == mod.table(rows)
+
+
+def test_sac_vs_sb3_note_is_generated_from_its_runs_and_its_reading_quotes_them(tmp_path):
+    """docs/notes/sac-scratch-vs-sb3.md is `scripts/vs_sb3.py --algo sac --report-only` of its json, and the
+    hand-written reading quotes the numbers that json gives."""
+    import json
+    import shutil
+
+    spec = importlib.util.spec_from_file_location("vs_sb3", ROOT / "scripts/vs_sb3.py")
+    vs = importlib.util.module_from_spec(spec)
+    import sys
+
+    sys.modules["vs_sb3"] = vs  # its dataclasses look their module up
+    spec.loader.exec_module(vs)
+    notes = ROOT / "docs/notes"
+    for name in ("sac-scratch-vs-sb3.json", "sac-scratch-vs-sb3.reading.md"):
+        shutil.copy(notes / name, tmp_path / name)
+    data = json.loads((notes / "sac-scratch-vs-sb3.json").read_text())
+    vs.write_md(data, tmp_path)
+    assert (tmp_path / "sac-scratch-vs-sb3.md").read_text() == (notes / "sac-scratch-vs-sb3.md").read_text()
+    reading = (notes / "sac-scratch-vs-sb3.reading.md").read_text()
+    import numpy as np
+
+    for impl in ("ours", "sb3"):
+        last5 = [np.mean([r["return_mean"] for r in run["rows"][-5:]]) for run in data["runs"] if run["impl"] == impl]
+        assert f"{np.mean(last5):.0f} ± {np.std(last5):.0f}" in reading
+    final = {run["impl"]: [] for run in data["runs"]}
+    for run in data["runs"]:
+        final[run["impl"]].append(run["rows"][-1]["return_mean"])
+    assert f"{np.mean(final['ours']):.0f} vs {np.mean(final['sb3']):.0f}" in reading
