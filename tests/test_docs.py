@@ -168,11 +168,13 @@ def test_sac_vs_sb3_note_is_generated_from_its_runs_and_its_reading_quotes_them(
     vs.write_md(data, tmp_path)
     assert (tmp_path / "sac-scratch-vs-sb3.md").read_text() == (notes / "sac-scratch-vs-sb3.md").read_text()
     reading = (notes / "sac-scratch-vs-sb3.reading.md").read_text()
+    methods = (ROOT / "docs/reference/methods.md").read_text()
     import numpy as np
 
     for impl in ("ours", "sb3"):
         last5 = [np.mean([r["return_mean"] for r in run["rows"][-5:]]) for run in data["runs"] if run["impl"] == impl]
-        assert f"{np.mean(last5):.0f} ± {np.std(last5):.0f}" in reading
+        quoted = f"{np.mean(last5):.0f} ± {np.std(last5):.0f}"
+        assert quoted in reading and quoted in methods
     final = {run["impl"]: [] for run in data["runs"]}
     for run in data["runs"]:
         final[run["impl"]].append(run["rows"][-1]["return_mean"])
