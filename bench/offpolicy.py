@@ -28,28 +28,22 @@ from __future__ import annotations
 
 import math
 from abc import abstractmethod
-from typing import Any, ClassVar
+from typing import ClassVar
 
 import numpy as np
 import torch
 
 from bench.method import Method
 from bench.replay import ReplayBatch, ReplayBuffer
-from bench.suite import EnvSpec
 from bench.updates import mean_stats
 
 
 class OffPolicyMethod(Method):
     """A Method whose iteration is the off-policy loop above."""
 
-    transient: ClassVar[tuple[str, ...]] = (*Method.transient,)
     # the budget's rollout size (n_envs, n_steps) would change how often updates run: the references'
     # schedule (n_envs, n_steps, utd) is part of the algorithm, so a budget sets only its env steps
     rollout_fields: ClassVar[tuple[str, ...]] = ()
-
-    @classmethod
-    def env_steps_per_iteration(cls, cfg: Any, env_spec: EnvSpec) -> int:
-        return cls.n_envs(cfg) * cfg.n_steps * env_spec.act_steps
 
     def start_replay(self, stored_shape: tuple[int, ...]) -> None:
         """The replay buffer (rows of `stored_shape` actions), the collector, the update counters."""
