@@ -123,3 +123,12 @@ def td_target(reward: torch.Tensor, terminated: torch.Tensor, gamma: float, next
 def ensemble_mse(q: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     """SB3's critic loss 0.5 * sum_i MSE(Q_i, y): q (n, B), target (B,) or (n, B) -> scalar."""
     return 0.5 * ((q - target) ** 2).mean(-1).sum()
+
+
+def descend(loss: torch.Tensor, optimizer: torch.optim.Optimizer) -> float:
+    """zero_grad -> backward -> step of one optimizer (the off-policy updates step each network on its
+    own loss; counting gradient steps is the template's) -> the loss's value."""
+    optimizer.zero_grad()
+    loss.backward()
+    optimizer.step()
+    return loss.item()

@@ -30,6 +30,7 @@ from bench import (
     SquashedGaussian,
     Temperature,
     combine_q,
+    descend,
     ensemble_mse,
     polyak,
     register_method,
@@ -153,10 +154,7 @@ class DSRL(OffPolicyMethod):
         """-> (this update's alpha, read before its step as SB3 does; the temperature's loss)."""
         alpha = self.temperature.alpha
         loss = self.temperature.loss(logp, self.cfg.target_entropy)
-        self.alpha_opt.zero_grad()
-        loss.backward()
-        self.alpha_opt.step()
-        return alpha, loss.item()
+        return alpha, descend(loss, self.alpha_opt)
 
     def next_q(self, next_obs: torch.Tensor, w_next: torch.Tensor) -> torch.Tensor:
         """The target critic at (s', w') -> (n, B): DSRL-NA reads it at the denoised chunk DDIM(s', w')."""
@@ -176,15 +174,11 @@ class DSRL(OffPolicyMethod):
             y = td_target(b.reward, b.terminated, cfg.gamma, next_v)
         q = self.critic(b.obs, b.act)
         critic_loss = ensemble_mse(q, y)
-        self.critic_opt.zero_grad()
-        critic_loss.backward()
-        self.critic_opt.step()
+        descend(critic_loss, self.critic_opt)
         # noise critics see w / bound, in [-1, 1] (SB3's scale_action)
         q_pi = self.noise_critic()(b.obs, w_pi / cfg.noise_bound)
         actor_loss = (alpha * logp - combine_q(q_pi, cfg.combine)).mean()
-        self.actor_opt.zero_grad()
-        actor_loss.backward()
-        self.actor_opt.step()
+        descend(actor_loss, self.actor_opt)
         polyak(self.critic_target, self.critic, cfg.tau)
         return {"critic_loss": critic_loss.item(), "actor_loss": actor_loss.item(), "alpha": alpha.item(),
                 "alpha_loss": alpha_loss, "entropy": -logp.mean().item(), "q": q.mean().item()}
@@ -198,8 +192,5 @@ class DSRL(OffPolicyMethod):
             with torch.no_grad():
                 target = self.critic(obs, self.executed(self.denoise(obs, w)))
             loss = ensemble_mse(self.q_noise(obs, w / self.cfg.noise_bound), target)
-            self.q_noise_opt.zero_grad()
-            loss.backward()
-            self.q_noise_opt.step()
-            losses.append(loss.item())
+            losses.append(descend(loss, self.q_noise_opt))
         return {"noise_critic_loss": sum(losses) / len(losses)} if losses else {}

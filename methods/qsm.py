@@ -22,7 +22,7 @@ from dataclasses import dataclass
 
 import torch
 
-from bench import OffPolicyMethod, QEnsemble, SamplerConfig, polyak, register_method, td_target
+from bench import OffPolicyMethod, QEnsemble, SamplerConfig, descend, polyak, register_method, td_target
 
 
 @dataclass(frozen=True)
@@ -100,10 +100,7 @@ class QSM(OffPolicyMethod):
             y = td_target(b.reward, b.terminated, cfg.gamma, next_q)
         q = self.critic(b.obs, self.executed(b.act))
         critic_loss = ((q - y) ** 2).mean(-1).sum()  # MSE(Q_1, y) + MSE(Q_2, y)
-        self.critic_opt.zero_grad()
-        critic_loss.backward()
-        self.critic_opt.step()
-        stats = {"critic_loss": critic_loss.item(), "q": q.mean().item(), "actor_loss": 0.0}
+        stats = {"critic_loss": descend(critic_loss, self.critic_opt), "q": q.mean().item(), "actor_loss": 0.0}
         if self.iteration > cfg.critic_warmup_iters:
             stats["actor_loss"] = self.actor_step(b)
         polyak(self.critic_target, self.critic, cfg.tau)
@@ -119,7 +116,4 @@ class QSM(OffPolicyMethod):
         q = self.critic(b.obs, self.executed(a_noised)).sum(0) / self.cfg.n_critics  # mean over the critics
         (grad,) = torch.autograd.grad(q.sum(), a_noised)  # zero on chunk steps the critic does not read
         loss = ((-self.actor.eps(a_noised.detach(), t, b.obs) - self.cfg.q_grad_coeff * grad) ** 2).mean()
-        self.actor_opt.zero_grad()
-        loss.backward()
-        self.actor_opt.step()
-        return loss.item()
+        return descend(loss, self.actor_opt)

@@ -26,6 +26,7 @@ from bench import (
     QEnsemble,
     Temperature,
     combine_q,
+    descend,
     ensemble_mse,
     polyak,
     register_method,
@@ -129,25 +130,16 @@ class SAC(OffPolicyMethod):
         if not warmup:
             chunk_pi, logp = self.act_sample(b.obs)
             alpha_loss = self.temperature.loss(logp, self.target_entropy)
-            self.alpha_opt.zero_grad()
-            alpha_loss.backward()
-            self.alpha_opt.step()
-            stats.update(alpha_loss=alpha_loss.item(), entropy=-logp.mean().item())
+            stats.update(alpha_loss=descend(alpha_loss, self.alpha_opt), entropy=-logp.mean().item())
         with torch.no_grad():
             next_chunk, next_logp = self.act_sample(b.next_obs)
             next_q = combine_q(self.critic_target(b.next_obs, self.executed(next_chunk))) - alpha * next_logp
             y = td_target(b.reward, b.terminated, cfg.gamma, next_q)
         q = self.critic(b.obs, b.act)
         critic_loss = ensemble_mse(q, y)
-        self.critic_opt.zero_grad()
-        critic_loss.backward()
-        self.critic_opt.step()
-        stats.update(critic_loss=critic_loss.item(), q=q.mean().item())
+        stats.update(critic_loss=descend(critic_loss, self.critic_opt), q=q.mean().item())
         if not warmup:
             actor_loss = (alpha * logp - combine_q(self.critic(b.obs, self.executed(chunk_pi)))).mean()
-            self.actor_opt.zero_grad()
-            actor_loss.backward()
-            self.actor_opt.step()
-            stats["actor_loss"] = actor_loss.item()
+            stats["actor_loss"] = descend(actor_loss, self.actor_opt)
         polyak(self.critic_target, self.critic, cfg.tau)
         return stats
