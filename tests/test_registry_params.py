@@ -89,10 +89,10 @@ def test_the_common_sampler_scores_a_shared_checkpoint_alike_under_every_method(
     assert (mix["common_score"], mix["common_return_mean"]) == (grpo["normalized_score"], grpo["return_mean"])
 
 @pytest.mark.parametrize("task", SUITES.get("toy").tasks)
-@pytest.mark.parametrize(("method", "peer"), [("sac", "gaussian_ppo"), ("qsm", "grpo")])
+@pytest.mark.parametrize(("method", "peer"), [("sac", "gaussian_ppo"), ("qsm", "grpo"), ("rsm", "grpo")])
 def test_an_off_policy_method_starts_from_the_shared_checkpoint_as_its_on_policy_peer(method, peer, task):
-    """SAC's actor is the BC Gaussian (its deterministic action the BC mean) and QSM's the BC denoiser: their
-    step-0 evaluations are their on-policy peers', to the bit."""
+    """SAC's actor is the BC Gaussian (its deterministic action the BC mean), QSM's the BC denoiser and RSM's
+    EMA policy a copy of it: their step-0 evaluations are their on-policy peers', to the bit."""
     a, b = _smoke(method, task).records[0], _smoke(peer, task).records[0]
     assert (a["normalized_score"], a["return_mean"]) == (b["normalized_score"], b["return_mean"])
 
