@@ -30,13 +30,14 @@ def curve(job: tuple) -> list[dict]:
     from bench.export import EvalParts, act_with
     from bench.method import EVAL_SAMPLER
     from bench.overrides import resolve_trial
-    from bench.pretrain import bc_curve
+    from bench.pretrain import bc_curve, demo_entry
     from bench.spec import TrialSpec
 
     plan = resolve_trial(TrialSpec(suite_name, task, FAMILIES[family], seed, "quick", tuple(sorted(sets.items()))))
     suite, env_spec = plan.suite, plan.env_spec
     args = list(plan.pretrain_args())
     recipe_steps, args[5] = args[5], steps
+    demo_key = demo_entry(suite, task, args[6])[1]  # which demonstrations (their provenance's hash)
     parts = EvalParts(EVAL_SAMPLER if family == "diffusion" else None)
     rows, t0 = [], time.perf_counter()
     # one evaluator for every point, as a trial keeps one: each run resets to the same states and noise
@@ -46,7 +47,8 @@ def curve(job: tuple) -> list[dict]:
         rets, succ, _ = ev.run(normalizer, lambda o: act_with(policy, parts, o, ev.generator,
                                                               env_spec.eval_deterministic))
         rows.append({"suite": suite_name, "task": task, "family": family, "seed": seed, "bc_steps": step,
-                     "recipe_steps": recipe_steps, "demos": args[6], "episodes": len(rets),
+                     "recipe_steps": recipe_steps, "demos": args[6], "demo_key": demo_key,
+                     "episodes": len(rets),
                      "normalized_score": float(suite.normalized_score(task, rets, succ).mean()),
                      "success_rate": float(succ.mean()), "return_mean": float(rets.mean()),
                      "seconds": time.perf_counter() - t0, "settings": sets, "label": label})
@@ -91,6 +93,36 @@ def table(rows: list[dict]) -> str:
                          + f" | {gain} |")
         lines.append("")
     return "\n".join(lines)
+
+
+def demo_key(suite_name: str, task: str, sets: dict | None = None) -> str:
+    """The content key of the demonstrations a `quick` trial of (suite, task) clones today."""
+    from bench.overrides import resolve_trial
+    from bench.pretrain import demo_entry
+    from bench.spec import TrialSpec
+
+    plan = resolve_trial(TrialSpec(suite_name, task, "grpo", 0, "quick", tuple(sorted((sets or {}).items()))))
+    return demo_entry(plan.suite, task, plan.budget.demo_episodes)[1]
+
+
+def starts_table(rows: list[dict], key=demo_key) -> str:
+    """The README's table of starts: per default task, each family's score at the recipe's BC steps
+    (mean over seeds, with the seeds' range), from runs under today's demonstrations and defaults."""
+    from bench.registry import SUITES
+
+    lines = ["| suite | task | " + " | ".join(FAMILIES) + " |", "|---|---|" + "---|" * len(FAMILIES)]
+    for suite in ("metaworld", "robosuite", "gym"):
+        for task in SUITES.get(suite).default_tasks:
+            k = key(suite, task)
+            cells = []
+            for fam in FAMILIES:
+                got = [r["normalized_score"] for r in rows if (r["suite"], r["task"], r["family"]) == (suite, task, fam)
+                       and r.get("demo_key") == k and not r["settings"] and not r.get("label")
+                       and r["bc_steps"] == r["recipe_steps"]]
+                cells.append(f"{sum(got) / len(got):.0f} ({min(got):.0f}-{max(got):.0f}, {len(got)} seeds)"
+                             if got else "not measured")
+            lines.append(f"| {suite} | {task} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
 
 
 def write_outputs(rows: list[dict]) -> None:
@@ -146,11 +178,11 @@ def main() -> None:
 
         sets = parse_sets(a.set)
         done = {(r["suite"], r["task"], r["family"], r["seed"], json.dumps(r["settings"], sort_keys=True),
-                 r.get("label", "")) for r in rows}
+                 r.get("label", ""), r.get("demo_key")) for r in rows}
         tasks = {s: a.tasks.split(",") if a.tasks else list(SUITES.get(s)().default_tasks) for s in a.suites.split(",")}
         jobs = [(s, t, f, int(seed), a.steps, a.every, sets, a.label) for s in tasks for t in tasks[s]
                 for f in a.families.split(",") for seed in a.seeds.split(",")
-                if (s, t, f, int(seed), json.dumps(sets, sort_keys=True), a.label) not in done]
+                if (s, t, f, int(seed), json.dumps(sets, sort_keys=True), a.label, demo_key(s, t, sets)) not in done]
         with mp.get_context("spawn").Pool(a.workers) as pool:
             for got in pool.imap_unordered(curve, jobs):
                 rows += got

@@ -9,6 +9,11 @@
 - Demos: the scripted `metaworld.policies` expert with N(0, 0.3^2) action noise, clipped to [-1, 1],
   from seeded states. A demo ends 10 steps after its first success (or at 500 steps): later steps
   only hover and would dominate the data. 100 demos per task at `quick`, the budget's own above it.
+- Mixed-quality demos: on the tasks in WORSE_OPERATOR, a share of the episodes comes from a worse
+  operator (robomimic's proficient and worse operators): the same expert stopping short, aiming at a
+  point part of the way back from the goal toward where the object started. Their observations show the
+  true goal, and they never succeed (success needs the object at the goal). A policy that averages the
+  two operators stops short too; one that keeps both modes can be steered toward the good one.
 """
 
 from __future__ import annotations
@@ -51,6 +56,25 @@ SUCCESS_TAIL = 10  # demo steps kept after the first success
 # Demonstrations per task: 100 at `quick` (the least a converged start needs; DPPO pretrains on
 # 100-300), the budget's own above it, 10 at `smoke` (a test of the machinery only).
 QUICK_DEMOS, SMOKE_DEMOS = 100, 10
+OBJECT, GOAL = slice(4, 7), slice(36, 39)  # the (first) object's and the goal's positions in the observation
+# task -> (share of demos by the worse operator, the fraction of the way it stops short): chosen so that every
+# policy family's converged start leaves room to improve (docs/results/bc-curves.md); other tasks: the expert
+WORSE_OPERATOR: dict[str, tuple[float, float]] = {
+    "pick-place-v3": (0.5, 0.4),
+    "push-v3": (0.5, 0.4),
+}
+
+
+def stopping_short(expert_action, first_obs: np.ndarray, shortfall: float):
+    """The worse operator of an episode that starts at `first_obs` (39,): `expert_action` aiming at the point
+    `shortfall` of the way back from the goal toward the object's starting position."""
+    start = first_obs[OBJECT].copy()
+
+    def act(obs: np.ndarray) -> np.ndarray:
+        seen = obs.copy()
+        seen[GOAL] = start + (1.0 - shortfall) * (obs[GOAL] - start)
+        return expert_action(seen)
+    return act
 
 
 @cache
@@ -211,9 +235,15 @@ class MetaWorldSuite(Suite):
                 "evaluator": "metaworld.evaluation.evaluation (MT1, pseudorandom tasks, 1 env, same-step autoreset)"}
 
     def demo_provenance(self, task):
-        return {"expert": f"metaworld.policies.ENV_POLICY_MAP[{task!r}]", "action_noise_std": NOISE_STD,
+        prov = {"expert": f"metaworld.policies.ENV_POLICY_MAP[{task!r}]", "action_noise_std": NOISE_STD,
                 "clip": [-1, 1], "horizon": HORIZON, "success_tail": SUCCESS_TAIL,
                 "states": "MT1(seed=0) train task (id % 50), ids from default_rng(seed)"}
+        if task in WORSE_OPERATOR:  # (absent otherwise: proficient-only demos keep their cache keys)
+            share, shortfall = WORSE_OPERATOR[task]
+            prov["worse_operator"] = {"share": share, "shortfall": shortfall,
+                                      "episodes": "the first round(share * n): the expert aiming at "
+                                                  "object start + (1 - shortfall) (goal - object start)"}
+        return prov
 
     def demos(self, task, n_episodes, seed):
         self.check_available()
@@ -224,10 +254,12 @@ class MetaWorldSuite(Suite):
             expert = ENV_POLICY_MAP[task]()
             env, tasks = _make(task, seed), _train_tasks(task)
             rng = np.random.default_rng(seed)
+            share, shortfall = WORSE_OPERATOR.get(task, (0.0, 0.0))
+            n_worse = round(share * n_episodes)
             out = []
-            for state_id in rng.integers(0, 2**31 - 1, n_episodes):
+            for i, state_id in enumerate(rng.integers(0, 2**31 - 1, n_episodes)):
                 obs = reset_to(env, tasks, int(state_id))
-                out.append(noisy_expert_episode(obs, env.step, expert.get_action, rng, NOISE_STD, HORIZON,
-                                                SUCCESS_TAIL))
+                act = stopping_short(expert.get_action, obs, shortfall) if i < n_worse else expert.get_action
+                out.append(noisy_expert_episode(obs, env.step, act, rng, NOISE_STD, HORIZON, SUCCESS_TAIL))
             env.close()
         return out

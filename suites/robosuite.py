@@ -12,8 +12,12 @@
 - Demos: a scripted proportional end-effector expert (above object -> descend -> close -> lift
   [-> above target -> lower -> release -> retreat]) that also holds the initial gripper orientation,
   with N(0, 0.2^2) noise on every action dimension, clipped to [-1, 1]; it re-grasps after a miss.
-  A demo ends 5 steps after its first success (or at the horizon). 20 demos per task (10 for smoke)
-  under every budget keep BC imperfect.
+  A demo ends 5 steps after its first success (or at the horizon). 100 demos per task at `quick`,
+  the budget's own above it, 10 at `smoke`.
+- Mixed-quality demos: on the tasks in WORSE_OPERATOR, a share of the episodes comes from a worse
+  operator (robomimic's proficient and worse operators): the same expert stopping short, carrying the
+  object only part of the way from where it started to its target before lowering and releasing it.
+  Such an episode does not succeed; a policy that averages the two operators stops short too.
 - Building one env compiles the MuJoCo model (~3-4 s): the smoke budget uses few envs.
 """
 
@@ -46,6 +50,9 @@ SUCCESS_TAIL = 5
 # 100-300), the budget's own above it, 10 at `smoke`. (Measured with early-stopped BC: 10 scripted
 # demos gave Lift 31%, PickPlaceCan 62%, Stack 6%; 200 gave ~100%.)
 QUICK_DEMOS, SMOKE_DEMOS = 100, 10
+# task -> (share of demos by the worse operator, the fraction of the way it stops short); Lift has no target
+# (Stack: cube A released 40% short still lands on cube B often enough to count, 70% short never did)
+WORSE_OPERATOR: dict[str, tuple[float, float]] = {"PickPlaceCan": (0.5, 0.4), "Stack": (0.5, 0.7)}
 GAIN, ROT_GAIN = 20.0, 2.0  # proportional gains: position error (m) -> action, axis-angle (rad) -> action
 # Snapshots walk robosuite's own objects, not its MuJoCo bindings (saved through mj_state instead).
 _WALK_INCLUDE, _WALK_EXCLUDE = ("robosuite.", "suites.robosuite"), ("robosuite.utils.binding_utils",)
@@ -103,17 +110,24 @@ class RobosuiteGym:
 class ScriptedExpert:
     """Phase machine over privileged state (object and target positions from the simulator)."""
 
-    def __init__(self, task: str, env):
-        self.task, self.env = task, env
-        self.phase, self.timer, self.quat0, self.z_lift = "above", 0, None, 0.0
+    def __init__(self, task: str, env, shortfall: float = 0.0):
+        self.task, self.env, self.shortfall = task, env, shortfall  # shortfall > 0: the worse operator
+        self.phase, self.timer, self.quat0, self.z_lift, self.start = "above", 0, None, 0.0, None
 
     def _positions(self, raw: dict):
         if self.task == "Lift":
             return raw["cube_pos"], None
         if self.task == "Stack":
-            return raw["cubeA_pos"], raw["cubeB_pos"] + np.array([0.0, 0.0, 0.05])
-        target = self.env.target_bin_placements[self.env.object_id] + np.array([0.0, 0.0, 0.1])
-        return raw["Can_pos"], target
+            obj, target = raw["cubeA_pos"], raw["cubeB_pos"] + np.array([0.0, 0.0, 0.05])
+        else:
+            obj = raw["Can_pos"]
+            target = self.env.target_bin_placements[self.env.object_id] + np.array([0.0, 0.0, 0.1])
+        if not self.shortfall:
+            return obj, target
+        if self.start is None:
+            self.start = obj.copy()
+        aim = self.start + (1.0 - self.shortfall) * (target - self.start)
+        return obj, np.array([aim[0], aim[1], target[2]])  # short in the plane, at the target's height
 
     def act(self, raw: dict) -> np.ndarray:
         import robosuite.utils.transform_utils as T
@@ -209,10 +223,16 @@ class RobosuiteSuite(Suite):
                               restore_fn=lambda env, snap: env.set_snapshot(snap))
 
     def demo_provenance(self, task):
-        return {"expert": "scripted proportional end-effector controller", "gains": [GAIN, ROT_GAIN],
+        prov = {"expert": "scripted proportional end-effector controller", "gains": [GAIN, ROT_GAIN],
                 "action_noise_std": NOISE_STD, "clip": [-1, 1], "horizon": TASKS[task][1],
                 "success_tail": SUCCESS_TAIL, "build_seed": BUILD_SEED,
                 "states": "env.rng state of default_rng(id), ids from default_rng(seed)"}
+        if task in WORSE_OPERATOR:  # (absent otherwise: proficient-only demos keep their cache keys)
+            share, shortfall = WORSE_OPERATOR[task]
+            prov["worse_operator"] = {"share": share, "shortfall": shortfall,
+                                      "episodes": "the first round(share * n): the expert's target moved to "
+                                                  "object start + (1 - shortfall) (target - object start) in x, y"}
+        return prov
 
     def demos(self, task, n_episodes, seed):
         self.check_available()
@@ -220,10 +240,13 @@ class RobosuiteSuite(Suite):
         with preserved_global_rng(), _quiet():
             env = RobosuiteGym(task, horizon)
             rng = np.random.default_rng(seed)
+            share, shortfall = WORSE_OPERATOR.get(task, (0.0, 0.0))
+            n_worse = round(share * n_episodes)
             out = []
-            for state_id in rng.integers(0, 2**31 - 1, n_episodes):
+            for i, state_id in enumerate(rng.integers(0, 2**31 - 1, n_episodes)):
                 obs = env.reset_to(int(state_id))
-                expert = ScriptedExpert(task, env.env)  # acts on the simulator's state, not the observation
+                # acts on the simulator's state, not the observation
+                expert = ScriptedExpert(task, env.env, shortfall if i < n_worse else 0.0)
                 out.append(noisy_expert_episode(obs, env.step, lambda _obs, ex=expert: ex.act(env.raw), rng, NOISE_STD,
                                                 horizon, SUCCESS_TAIL))
             env.close()

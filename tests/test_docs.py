@@ -6,6 +6,7 @@ import re
 from pathlib import Path
 
 import pandas as pd
+import pytest
 
 ROOT = Path(__file__).parents[1]
 _spec = importlib.util.spec_from_file_location("leaderboard_tables", ROOT / "scripts/leaderboard_tables.py")
@@ -137,16 +138,17 @@ def test_toml_snippets_are_entries_of_the_example_packages():
             assert any(pkg["project"]["entry-points"].get(group, {}).items() >= entries.items() for pkg in packages)
 
 
-def test_bc_curve_table_is_generated_from_its_rows():
-    """docs/results/bc-curves.md is what scripts/pretrained_scores.py makes of bc-curves.json."""
+@pytest.mark.parametrize("script, name", [("pretrained_scores", "bc-curves"), ("demo_quality", "demo-quality")])
+def test_results_table_is_generated_from_its_rows(script, name):
+    """docs/results/{bc-curves,demo-quality}.md are what their scripts make of the json beside them."""
     import importlib.util
     import json
 
-    spec = importlib.util.spec_from_file_location("pretrained_scores", ROOT / "scripts/pretrained_scores.py")
+    spec = importlib.util.spec_from_file_location(script, ROOT / f"scripts/{script}.py")
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
-    rows = json.loads((ROOT / "docs/results/bc-curves.json").read_text())
-    assert (ROOT / "docs/results/bc-curves.md").read_text() == mod.table(rows)
+    rows = json.loads((ROOT / f"docs/results/{name}.json").read_text())
+    assert (ROOT / f"docs/results/{name}.md").read_text() == mod.table(rows)
 
 
 def test_sac_vs_sb3_note_is_generated_from_its_runs_and_its_reading_quotes_them(tmp_path):

@@ -213,3 +213,22 @@ def test_metaworld_vectorized_contacts_leave_trajectories_bit_identical(task):
     mw.use_fast_contacts(True)
     assert 0 < sum(step[4] for step in loop) < len(loop), "both contact outcomes must occur"
     assert loop == fast
+
+
+def test_metaworld_worse_operator_stops_short_while_observations_show_the_goal():
+    """Mixed-quality demos: on push the first half of the episodes come from the expert stopping short. Its
+    puck ends near the point WORSE_OPERATOR's shortfall of the way back from the goal, not at the goal,
+    while every observation shows the true goal; the other half is the plain expert."""
+    from suites.metaworld import GOAL, OBJECT, WORSE_OPERATOR
+
+    suite, task = _suite("metaworld"), "push-v3"
+    share, shortfall = WORSE_OPERATOR[task]
+    assert suite.demo_provenance(task)["worse_operator"]["share"] == share
+    worse, good = suite.demos(task, 2, seed=0)
+    goal, start = worse.observations[0, GOAL], worse.observations[0, OBJECT]
+    assert np.allclose(worse.observations[:, GOAL], goal)  # the true goal, in view throughout
+    aim = start + (1 - shortfall) * (goal - start)
+    puck = worse.observations[-1, OBJECT]
+    assert np.linalg.norm(puck - aim) < 0.5 * np.linalg.norm(puck - goal)
+    assert not worse.success and good.success
+    assert "worse_operator" not in suite.demo_provenance("reach-v3")  # an expert-only task keeps its key
