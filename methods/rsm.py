@@ -6,7 +6,7 @@ of Q over the candidates:
     a   = best-of-N DDPM sample of the online policy at s, plus N(0, (noise_scale alpha)^2) noise
     x_t = sqrt(ab_t) a + sqrt(1 - ab_t) eps_1,                   t ~ U{0..K-1}
     for M candidates eps_2^j ~ N(0, I):  a^j = clip((x_t - sqrt(1 - ab_t) eps_2^j) / sqrt(ab_t), -1, 1)
-    w^j = softmax_j(min_i Q_i(s, a^j) alpha_init / alpha)
+    w^j = softmax_j(min_i Q_i(s, a^j) weight_scale / alpha)
     loss = mean over batch, candidates and elements of  w^j (eps_theta(x_t, t, s) - eps_2^j)^2
 
 Double-Q critics over (s, executed chunk) learn by 1-step TD toward r + gamma min_i Qbar_i(s', a') (a' the
@@ -63,6 +63,7 @@ class RSMConfig:
     particles: int = 32  # best-of-N chunks for acting and for a'
     candidates: int = 64  # reverse samples per noised chunk in the policy loss
     alpha_init: float = 5.0
+    weight_scale: float = 5.0  # the weights' softmax reads Q x weight_scale / alpha (the code's constant 5)
     alpha_lr: float = 7e-3
     alpha_every: int = 250  # updates between temperature steps
     target_entropy_scale: float = 0.9  # target entropy: -scale per executed action element
@@ -78,12 +79,12 @@ class RSM(OffPolicyMethod):
     # From the pretrained checkpoint: the warm-up collects with it for as long as SAC's and DSRL's, and
     # alpha starts where the exploration std is the 0.1 that every diffusion fine-tuning rollout floors at.
     presets = {
-        "manipulation": {"learning_starts": 6_004, "alpha_init": 1.0, "particles": 4, "utd": 0.05},
-        "locomotion": {"learning_starts": 8_004, "alpha_init": 1.0, "particles": 4, "utd": 0.05},
-        "toy": {"learning_starts": 32, "alpha_init": 1.0, "n_envs": 4, "utd": 0.01, "particles": 4,
-                "candidates": 16},
+        "manipulation": {"learning_starts": 6_004, "alpha_init": 1.0, "weight_scale": 1.0, "particles": 4, "utd": 0.05},
+        "locomotion": {"learning_starts": 8_004, "alpha_init": 1.0, "weight_scale": 1.0, "particles": 4, "utd": 0.05},
+        "toy": {"learning_starts": 32, "alpha_init": 1.0, "weight_scale": 50.0, "n_envs": 4, "utd": 0.01,
+                "particles": 4, "candidates": 16},
     }
-    config_ranges = {"utd": (1e-4, 100.0), "particles": (1, 1024), "candidates": (1, 4096),
+    config_ranges = {"utd": (1e-4, 100.0), "particles": (1, 1024), "candidates": (1, 4096), "weight_scale": (1e-6, 1e6),
                      "alpha_init": (1e-6, 1e3), "delay_update": (1, 10_000), "alpha_every": (1, 10**9)}
 
     def __init__(self, cfg: RSMConfig, ctx):
@@ -170,7 +171,7 @@ class RSM(OffPolicyMethod):
         eps2 = torch.randn(x_wide.shape, generator=gen)
         with torch.no_grad():
             cand = ((x_wide - (1 - ab_wide).sqrt() * eps2) / ab_wide.sqrt()).clamp(-1.0, 1.0)
-            score = combine_q(self.critic(obs_wide, self.executed(cand))) * (self.cfg.alpha_init / alpha)
+            score = combine_q(self.critic(obs_wide, self.executed(cand))) * (self.cfg.weight_scale / alpha)
             w = torch.softmax(score.view(B, M), 1).view(-1, 1, 1)
         # the M copies of a row share x_t, t and s, so the denoiser runs once per row (the reference runs it
         # on every copy: the same values and gradient, M times the work)
