@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import json
 import multiprocessing as mp
+import os
 import time
 from pathlib import Path
 
@@ -95,6 +96,17 @@ def table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def append_rows(path: Path, new: list[dict]) -> list[dict]:
+    """Add `new` to the json's rows as they are now (other runs may have added theirs meanwhile) -> all rows."""
+    rows = json.loads(path.read_text()) if path.exists() else []
+    rows += new
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(f".tmp{os.getpid()}")
+    tmp.write_text(json.dumps(rows, indent=1) + "\n")
+    os.replace(tmp, path)
+    return rows
+
+
 def demo_key(suite_name: str, task: str, sets: dict | None = None) -> str:
     """The content key of the demonstrations a `quick` trial of (suite, task) clones today."""
     from bench.overrides import resolve_trial
@@ -119,19 +131,32 @@ def starts_table(rows: list[dict], key=demo_key) -> str:
                 got = [r["normalized_score"] for r in rows if (r["suite"], r["task"], r["family"]) == (suite, task, fam)
                        and r.get("demo_key") == k and not r["settings"] and not r.get("label")
                        and r["bc_steps"] == r["recipe_steps"]]
-                cells.append(f"{sum(got) / len(got):.0f} ({min(got):.0f}-{max(got):.0f}, {len(got)} seeds)"
-                             if got else "not measured")
+                n = f"{len(got)} seed{'s' if len(got) > 1 else ''}"
+                mean = sum(got) / len(got) if got else 0.0
+                cells.append(f"{mean:.0f} ({min(got):.0f}-{max(got):.0f}, {n})" if got else "not measured")
             lines.append(f"| {suite} | {task} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
 
+def write_readme_starts(rows: list[dict]) -> None:
+    """Replace the README's table of starts (the lines from its header row to the next blank line)."""
+    readme = OUT.parents[2] / "README.md"
+    lines = readme.read_text().split("\n")
+    head = next(i for i, line in enumerate(lines) if line.startswith("| suite | task | " + " | ".join(FAMILIES)))
+    end = next(i for i in range(head, len(lines)) if not lines[i].startswith("|"))
+    readme.write_text("\n".join(lines[:head] + starts_table(rows).rstrip("\n").split("\n") + lines[end:]))
+
+
 def write_outputs(rows: list[dict]) -> None:
-    """The table and the figure (each seed's points, the families' means), from the rows."""
+    """The table and the figure (each seed's points, the families' means), and the README's starts."""
     import numpy as np
     import pandas as pd
 
     OUT.with_suffix(".md").write_text(table(rows))
+    write_readme_starts(rows)
     df = _with_variant(pd.DataFrame(rows))
+    if "demo_key" in df:  # the figure shows the runs on today's demonstrations; the table keeps every screen
+        df = df[df["demo_key"].notna()]
     import matplotlib
 
     matplotlib.use("Agg")
@@ -185,9 +210,7 @@ def main() -> None:
                 if (s, t, f, int(seed), json.dumps(sets, sort_keys=True), a.label, demo_key(s, t, sets)) not in done]
         with mp.get_context("spawn").Pool(a.workers) as pool:
             for got in pool.imap_unordered(curve, jobs):
-                rows += got
-                path.parent.mkdir(parents=True, exist_ok=True)
-                path.write_text(json.dumps(rows, indent=1) + "\n")
+                rows = append_rows(path, got)
     if rows:
         write_outputs(rows)
 

@@ -151,6 +151,20 @@ def test_results_table_is_generated_from_its_rows(script, name):
     assert (ROOT / f"docs/results/{name}.md").read_text() == mod.table(rows)
 
 
+def test_readme_starts_are_the_curves_at_the_recipe():
+    """The README's table of starts is what scripts/pretrained_scores.py computes from bc-curves.json for
+    today's demonstrations (their content keys) and the recipe's BC steps."""
+    import json
+
+    spec = importlib.util.spec_from_file_location("pretrained_scores", ROOT / "scripts/pretrained_scores.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    rows = json.loads((ROOT / "docs/results/bc-curves.json").read_text())
+    table = mod.starts_table(rows)
+    assert table in (ROOT / "README.md").read_text()
+    assert table.count(" seed") >= 4  # measured starts, not only "not measured"
+
+
 def test_sac_vs_sb3_note_is_generated_from_its_runs_and_its_reading_quotes_them(tmp_path):
     """docs/notes/sac-scratch-vs-sb3.md is `scripts/vs_sb3.py --algo sac --report-only` of its json, and the
     hand-written reading quotes the numbers that json gives."""
