@@ -50,6 +50,22 @@ def _has_avx2() -> bool:
     return "avx2" in _cpuinfo("flags").split()
 
 
+def bf16_native() -> tuple[bool, str]:
+    """Whether bf16 matrix products can run on this CPU's bf16 units: it has AMX-BF16 or AVX-512 BF16, and
+    oneDNN and ATen may use them (`pin` holds them to AVX2, where bf16 is emulated, about 10x slower than
+    fp32). -> (True, "") or (False, why not)."""
+    flags = set(_cpuinfo("flags").split())
+    units = sorted(flags & {"amx_bf16", "avx512_bf16"})
+    if not units:
+        cpu = cpu_model() or platform.machine()
+        return False, f"this CPU ({cpu}) has no bf16 matrix units (AMX-BF16, AVX-512 BF16)"
+    held = [k for k in ("ONEDNN_MAX_CPU_ISA", "ATEN_CPU_CAPABILITY") if os.environ.get(k, "").lower() == "avx2"]
+    if held:
+        return False, (f"its {' and '.join(units)} units are unused while {' and '.join(held)} hold the kernels "
+                       f"to AVX2 (set {NATIVE}=1 to let torch choose)")
+    return True, ""
+
+
 def pin() -> None:
     """Pin the kernels' code paths (see the module docstring); a no-op off x86-64, without AVX2 or with
     DIFFRL_BENCH_NATIVE_KERNELS=1. Once torch is loaded its choices are made: then this process and the

@@ -8,6 +8,8 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, fields
 from typing import Any
 
+import torch
+
 from bench.config import Budget, apply_overrides, customize_budget, get_budget, stable_hash
 from bench.errors import UserError
 from bench.pretrain import PolicySettings
@@ -140,6 +142,13 @@ def validate_spec(spec: TrialSpec) -> None:
         if not low <= value <= high:
             raise UserError(f"{spec.method}: {name}={value} is outside its range [{low:g}, {high:g}]; "
                             f"set it with --set {spec.method}.{name}=<value in range>")
-    policy_settings(suite, spec.task, p_over)
+    settings = policy_settings(suite, spec.task, p_over)
+    on_cpu = spec.device == "cpu" or (spec.device == "auto" and not torch.cuda.is_available())
+    if settings.diffusion.precision == "bf16" and method_cls.policy_family == "diffusion" and on_cpu:
+        from bench.numerics import bf16_native
+
+        native, why = bf16_native()
+        if not native:
+            raise UserError(f"--set policy.precision=bf16 runs slower than fp32 here: {why}; use fp32 on this machine")
     if method_cls.needs_group_resets and not suite.supports_group_resets:
         raise UserError(f"method {spec.method!r} needs identical-state group resets, which suite {spec.suite!r} lacks")

@@ -58,8 +58,14 @@ def sb3_vs_gaussian_ppo(rollouts: int = 2, log=print) -> dict[str, Any]:
 def dppo_reference_iteration(log=print, device: str = "cpu") -> dict[str, Any]:
     """One DPPO iteration at the reference config, fp32 (the reference's precision) and with the opt-in
     bf16 denoiser (policy.precision=bf16), measured one after the other in this process on `device`."""
+    from bench.numerics import bf16_native
+
     out = {}
     for precision in ("fp32", "bf16"):
+        native, why = bf16_native()
+        if precision == "bf16" and device == "cpu" and not native:
+            log(f"DPPO, reference Hopper config, bf16: not measured, {why} (bf16 would run slower than fp32)")
+            continue
         over = DPPO_REFERENCE + ((("policy.precision", "bf16"),) if precision == "bf16" else ())
         r = method_throughput(TrialSpec("gym", "hopper", "dppo", 0, "smoke", over, device=device), iterations=1,
                               warmup=0)

@@ -71,3 +71,33 @@ def test_weights_sha256_tells_weights_apart_bit_for_bit():
     with torch.no_grad():
         b.weight[0, 0] = torch.nextafter(b.weight[0, 0], torch.tensor(1.0))  # one bit of one weight
     assert weights_sha256(a) != weights_sha256(b)
+
+
+@pytest.mark.parametrize(("flags", "env", "native"), [
+    ("fpu avx2", {}, False),  # no bf16 units
+    ("fpu avx2 avx512_bf16", {"ONEDNN_MAX_CPU_ISA": "AVX2"}, False),  # units, but the kernels held to AVX2
+    ("fpu avx2 avx512_bf16", {"ATEN_CPU_CAPABILITY": "avx2"}, False),
+    ("fpu avx2 amx_bf16", {}, True),
+    ("fpu avx2 avx512_bf16", {}, True),
+])
+def test_bf16_pays_only_on_bf16_units_the_kernels_may_use(flags, env, native, monkeypatch):
+    for k in ("ONEDNN_MAX_CPU_ISA", "ATEN_CPU_CAPABILITY"):
+        monkeypatch.delenv(k, raising=False)
+    for k, v in env.items():
+        monkeypatch.setenv(k, v)
+    monkeypatch.setattr(numerics, "_cpuinfo", lambda field: flags if field == "flags" else "Some CPU")
+    ok, why = numerics.bf16_native()
+    assert ok == native and (ok or why)
+    if env:
+        assert numerics.NATIVE in why  # says how to let torch use the units
+
+
+def test_bf16_on_a_cpu_where_it_is_slow_is_one_line_and_nothing_written(monkeypatch, capfd, tmp_path):
+    from bench.cli import main
+
+    monkeypatch.setattr(numerics, "bf16_native", lambda: (False, "this CPU has no bf16 matrix units"))
+    rc = main(["run", "--suite", "toy", "--methods", "dppo", "--budget", "smoke", "--seeds", "1",
+               "--set", "policy.precision=bf16", "--dry-run", "--results", str(tmp_path / "res")])
+    err = capfd.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and "policy.precision=bf16" in err[0] and "no bf16 matrix units" in err[0]
+    assert not (tmp_path / "res").exists()
