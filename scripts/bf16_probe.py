@@ -37,8 +37,9 @@ def main() -> None:
     fp32 = min(seconds_per_pass(net, x, False) for _ in range(3))
     bf16 = min(seconds_per_pass(net, x, True) for _ in range(3))
     native, why = bf16_native()
+    verdict = "yes" if native else f"no ({why})"
     print(f"{cpu_model()}, {NATIVE}={os.environ.get(NATIVE, '0')}: fp32 {fp32 * 1e3:.1f} ms, bf16 {bf16 * 1e3:.1f} ms "
-          f"per pass (bf16 / fp32 = {bf16 / fp32:.2f}); bench allows bf16 here: {native}{'' if native else f' ({why})'}")
+          f"per pass (bf16 / fp32 = {bf16 / fp32:.2f}); bench allows bf16 here: {verdict}")
 
 
 if __name__ == "__main__":
