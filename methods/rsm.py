@@ -107,10 +107,10 @@ class RSM(OffPolicyMethod):
     def executed(self, chunk: torch.Tensor) -> torch.Tensor:
         return chunk[:, : self.ctx.policy_spec.act_steps].flatten(1)
 
-    def best_of(self, obs: torch.Tensor, net: torch.nn.Module | None) -> torch.Tensor:
-        """obs (B, obs_dim) -> the chunk (B, H, Da) of `particles` DDPM samples (of `net`, or the online
-        denoiser) with the highest min_i Q_i, plus the exploration noise, clipped to [-1, 1]."""
-        B, N = obs.shape[0], self.cfg.particles
+    def best_of(self, obs: torch.Tensor, net: torch.nn.Module | None, n: int | None = None) -> torch.Tensor:
+        """obs (B, obs_dim) -> the chunk (B, H, Da) of n (default `particles`) DDPM samples (of `net`, or the
+        online denoiser) with the highest min_i Q_i, plus the exploration noise, clipped to [-1, 1]."""
+        B, N = obs.shape[0], n or self.cfg.particles
         wide = obs.repeat_interleave(N, 0)
         frozen = {"frozen": net, "n_frozen": self.actor.K} if net is not None else {}
         chunks = self.actor.sample(wide, self.sampler, train=True, generator=self.ctx.generator,
@@ -123,6 +123,12 @@ class RSM(OffPolicyMethod):
     @torch.no_grad()
     def explore_step(self, obs):
         chunk = self.best_of(obs, self.target_net)
+        return chunk, chunk[:, : self.ctx.policy_spec.act_steps]
+
+    @torch.no_grad()
+    def warmup_step(self, obs):
+        """The pretrained policy itself: one sample each, no choice by the critics, which know nothing yet."""
+        chunk = self.best_of(obs, self.target_net, n=1)
         return chunk, chunk[:, : self.ctx.policy_spec.act_steps]
 
     def eval_parts(self) -> EvalParts:

@@ -129,6 +129,7 @@ def test_metaworld_official_and_bench_protocols_agree(tmp_path, capfd):
     from bench.evaluation import evaluate_policy, official_evaluate_policy
     from bench.pretrain import get_demos
     from bench.registry import SUITES
+    from suites.metaworld import WORSE_OPERATOR
 
     results = tmp_path / "r"
     assert main(["run", "--suite", "metaworld", "--tasks", "reach-v3", "--methods", "gaussian_ppo", "--seeds", "1",
@@ -153,8 +154,10 @@ def test_metaworld_official_and_bench_protocols_agree(tmp_path, capfd):
 
     got = suite.official_evaluation(task, NoisyExpert(), 50, 0)["success_rate"]
     demos, _ = get_demos(suite, task, 50)
-    want = float(np.mean([d.success for d in demos]))
-    assert abs(got - want) <= 3 * math.sqrt(want * (1 - want) * (1 / 50 + 1 / 50)) + 0.02, (got, want)
+    share, _ = WORSE_OPERATOR[task]
+    proficient = demos[round(share * len(demos)):]  # the first episodes are the worse operator's
+    want = float(np.mean([d.success for d in proficient]))
+    assert abs(got - want) <= 3 * math.sqrt(want * (1 - want) * (1 / 50 + 1 / len(proficient))) + 0.02, (got, want)
 
 
 VIDEO_CASES = {"gym": "hopper", "metaworld": "reach-v3", "robosuite": "Lift"}
