@@ -31,7 +31,8 @@ _API = {
     # what a suite needs beyond the contract: its episodes and step records, the gymnasium adapter and
     # observation history, MuJoCo snapshots for bit-exact resume, seeding, hashing and the cache
     "Episode": "bench.data", "noisy_expert_episode": "bench.data", "cache_dir": "bench.data",
-    "file_sha256": "bench.data", "ChunkStep": "bench.suite", "GymChunkVecEnv": "bench.suite",
+    "worse_operator": "bench.data", "file_sha256": "bench.data", "ChunkStep": "bench.suite",
+    "GymChunkVecEnv": "bench.suite",
     "ObsHistory": "bench.suite", "wrap_env": "bench.suite", "preserved_global_rng": "bench.suite",
     "gym_mujoco_snapshot": "bench.snapshot", "gym_mujoco_restore": "bench.snapshot", "mj_state": "bench.snapshot",
     "mj_restore": "bench.snapshot", "object_state": "bench.snapshot", "restore_object": "bench.snapshot",

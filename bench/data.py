@@ -51,6 +51,14 @@ def noisy_expert_episode(obs: np.ndarray, step: Callable, expert_action: Callabl
     return Episode(np.array(O), np.array(A), np.array(R), False, first is not None)
 
 
+def worse_operator(share: float, shortfall: float, aim: str) -> dict:
+    """The provenance entry of mixed-quality demonstrations (part of their cache key), as the real suites
+    declare them: the first round(share * n) of n episodes are a worse operator's, the expert aiming at
+    `aim`, `shortfall` of the way short."""
+    return {"share": share, "shortfall": shortfall,
+            "episodes": f"the first round(share * n): the expert aiming at {aim}"}
+
+
 def cache_dir() -> Path:
     """Demos and checkpoints live outside the repository: $DIFFRL_BENCH_CACHE or ~/.cache/diffrl-bench."""
     root = os.environ.get("DIFFRL_BENCH_CACHE") or os.path.join(os.path.expanduser("~"), ".cache", "diffrl-bench")

@@ -34,6 +34,7 @@ from bench import (
     noisy_expert_episode,
     preserved_global_rng,
     register_suite,
+    worse_operator,
 )
 
 TASKS = (
@@ -239,10 +240,8 @@ class MetaWorldSuite(Suite):
                 "clip": [-1, 1], "horizon": HORIZON, "success_tail": SUCCESS_TAIL,
                 "states": "MT1(seed=0) train task (id % 50), ids from default_rng(seed)"}
         if task in WORSE_OPERATOR:  # (absent otherwise: proficient-only demos keep their cache keys)
-            share, shortfall = WORSE_OPERATOR[task]
-            prov["worse_operator"] = {"share": share, "shortfall": shortfall,
-                                      "episodes": "the first round(share * n): the expert aiming at "
-                                                  "object start + (1 - shortfall) (goal - object start)"}
+            prov["worse_operator"] = worse_operator(*WORSE_OPERATOR[task],
+                                                    "object start + (1 - shortfall) (goal - object start)")
         return prov
 
     def demos(self, task, n_episodes, seed):

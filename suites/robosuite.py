@@ -39,6 +39,7 @@ from bench import (
     preserved_global_rng,
     register_suite,
     restore_object,
+    worse_operator,
 )
 
 # task: (observation dim, horizon)
@@ -228,10 +229,8 @@ class RobosuiteSuite(Suite):
                 "success_tail": SUCCESS_TAIL, "build_seed": BUILD_SEED,
                 "states": "env.rng state of default_rng(id), ids from default_rng(seed)"}
         if task in WORSE_OPERATOR:  # (absent otherwise: proficient-only demos keep their cache keys)
-            share, shortfall = WORSE_OPERATOR[task]
-            prov["worse_operator"] = {"share": share, "shortfall": shortfall,
-                                      "episodes": "the first round(share * n): the expert's target moved to "
-                                                  "object start + (1 - shortfall) (target - object start) in x, y"}
+            prov["worse_operator"] = worse_operator(*WORSE_OPERATOR[task], "object start + (1 - shortfall) "
+                                                    "(target - object start) in x and y, at the target's height")
         return prov
 
     def demos(self, task, n_episodes, seed):
