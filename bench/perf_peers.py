@@ -60,9 +60,8 @@ def dppo_reference_iteration(log=print, device: str = "cpu") -> dict[str, Any]:
     bf16 denoiser (policy.precision=bf16), measured one after the other in this process on `device`."""
     from bench.numerics import bf16_native
 
-    out = {}
+    out, (native, why) = {}, bf16_native()
     for precision in ("fp32", "bf16"):
-        native, why = bf16_native()
         if precision == "bf16" and device == "cpu" and not native:
             log(f"DPPO, reference Hopper config, bf16: not measured, {why} (bf16 would run slower than fp32)")
             continue

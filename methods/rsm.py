@@ -115,8 +115,11 @@ class RSM(OffPolicyMethod):
         frozen = {"frozen": net, "n_frozen": self.actor.K} if net is not None else {}
         chunks = self.actor.sample(wide, self.sampler, train=True, generator=self.ctx.generator,
                                    record_logprob=False, **frozen).actions
-        q = combine_q(self.critic(wide, self.executed(chunks))).view(B, N)
-        best = chunks.view(B, N, *chunks.shape[1:])[torch.arange(B), q.argmax(1)]
+        if N == 1:  # nothing to choose (the warm-up): no critic pass
+            best = chunks
+        else:
+            q = combine_q(self.critic(wide, self.executed(chunks))).view(B, N)
+            best = chunks.view(B, N, *chunks.shape[1:])[torch.arange(B), q.argmax(1)]
         noise = torch.randn(best.shape, generator=self.ctx.generator) * (self.cfg.noise_scale * self.temperature.alpha)
         return (best + noise).clamp(-1.0, 1.0)
 

@@ -131,9 +131,11 @@ def starts_table(rows: list[dict], key=demo_key) -> str:
                 got = [r["normalized_score"] for r in rows if (r["suite"], r["task"], r["family"]) == (suite, task, fam)
                        and r.get("demo_key") == k and not r["settings"] and not r.get("label")
                        and r["bc_steps"] == r["recipe_steps"]]
+                if not got:
+                    cells.append("not measured")
+                    continue
                 n = f"{len(got)} seed{'s' if len(got) > 1 else ''}"
-                mean = sum(got) / len(got) if got else 0.0
-                cells.append(f"{mean:.0f} ({min(got):.0f}-{max(got):.0f}, {n})" if got else "not measured")
+                cells.append(f"{sum(got) / len(got):.0f} ({min(got):.0f}-{max(got):.0f}, {n})")
             lines.append(f"| {suite} | {task} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
@@ -205,9 +207,10 @@ def main() -> None:
         done = {(r["suite"], r["task"], r["family"], r["seed"], json.dumps(r["settings"], sort_keys=True),
                  r.get("label", ""), r.get("demo_key")) for r in rows}
         tasks = {s: a.tasks.split(",") if a.tasks else list(SUITES.get(s)().default_tasks) for s in a.suites.split(",")}
+        keys = {(s, t): demo_key(s, t, sets) for s in tasks for t in tasks[s]}
         jobs = [(s, t, f, int(seed), a.steps, a.every, sets, a.label) for s in tasks for t in tasks[s]
                 for f in a.families.split(",") for seed in a.seeds.split(",")
-                if (s, t, f, int(seed), json.dumps(sets, sort_keys=True), a.label, demo_key(s, t, sets)) not in done]
+                if (s, t, f, int(seed), json.dumps(sets, sort_keys=True), a.label, keys[s, t]) not in done]
         with mp.get_context("spawn").Pool(a.workers) as pool:
             for got in pool.imap_unordered(curve, jobs):
                 rows = append_rows(path, got)
