@@ -71,6 +71,8 @@ def _parser() -> argparse.ArgumentParser:
     perf.add_argument("--iterations", type=int, default=2)
     perf.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE")
     perf.add_argument("--json", default=None, help="also write the numbers to this file")
+    perf.add_argument("--trial", action="store_true",
+                      help="one whole trial per task and method at --budget, evaluations included, and its split")
     perf.add_argument("--peers", action="store_true", help="also: Gaussian PPO vs SB3 PPO, DPPO reference config")
     perf.add_argument("--scaleout", action="store_true", help="also: robosuite trials/hour with 1 vs 2 Ray workers")
     perf.add_argument("--report-trials", type=int, default=1000, help="synthetic trials for the report timing")
@@ -264,8 +266,13 @@ def cmd_perf(args) -> None:
     if args.iterations < 1:
         raise UserError(f"--iterations must be a positive integer, got {args.iterations}")
     log = lambda s: print(s, flush=True)  # noqa: E731
-    out = run_perf(args.suite, tasks, methods, args.budget, args.iterations,
-                   tuple(sorted(parse_sets(args.sets).items())), log=log)
+    overrides = tuple(sorted(parse_sets(args.sets).items()))
+    if args.trial:
+        from bench.perf import run_trials
+
+        out = run_trials(args.suite, tasks, methods, args.budget, overrides, log=log)
+    else:
+        out = run_perf(args.suite, tasks, methods, args.budget, args.iterations, overrides, log=log)
     if args.peers:
         from bench import perf_peers
 

@@ -128,6 +128,8 @@ class Method(ABC):
     later_defaults: ClassVar[dict[str, Any]] = {}
     # {config field: (low, high)}: the range a value must lie in (inclusive), checked before any trial runs
     config_ranges: ClassVar[dict[str, tuple[float, float]]] = {}
+    # {config field: allowed values}: for the fields that name a choice, checked the same way
+    config_choices: ClassVar[dict[str, tuple[str, ...]]] = {}
 
     def __init__(self, cfg: Any, ctx: TrialContext):
         self.cfg, self.ctx = cfg, ctx

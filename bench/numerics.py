@@ -84,6 +84,20 @@ def pin() -> None:
         os.environ.setdefault(k, v)
 
 
+def machine_line(threads: int) -> str:
+    """One line naming what a measurement ran on: the CPU, its cores, the torch threads per job, its vector
+    and matrix units and whether the kernels are held to AVX2, the torch build (opens every `bench perf`)."""
+    import torch
+
+    flags = set(_cpuinfo("flags").split())
+    units = [name for flag, name in (("avx2", "AVX2"), ("avx512f", "AVX-512"), ("avx512_bf16", "AVX-512 BF16"),
+                                      ("amx_bf16", "AMX-BF16")) if flag in flags]
+    held = os.environ.get("ATEN_CPU_CAPABILITY", "").lower() == "avx2" and os.environ.get(NATIVE) != "1"
+    kernels = "held to AVX2" if held else f"torch's choice ({torch.backends.cpu.get_cpu_capability()})"
+    return (f"machine: {cpu_model() or platform.machine()}, {os.cpu_count()} cores, {threads} torch thread(s) per "
+            f"job, {' / '.join(units) or 'no AVX2'}, kernels {kernels}, torch {torch.__version__}")
+
+
 def fingerprint() -> dict[str, str]:
     """What a trial's numbers depend on beyond its config: the machine, the kernels' code paths and
     the torch build. -> {"cpu", "machine", "torch_cpu_capability", "MKL_CBWR", ...}."""

@@ -142,6 +142,10 @@ def validate_spec(spec: TrialSpec) -> None:
         if not low <= value <= high:
             raise UserError(f"{spec.method}: {name}={value} is outside its range [{low:g}, {high:g}]; "
                             f"set it with --set {spec.method}.{name}=<value in range>")
+    for name, allowed in method_cls.config_choices.items():
+        if getattr(cfg, name) not in allowed:
+            raise UserError(f"{spec.method}: {name}={getattr(cfg, name)!r} is not one of {', '.join(allowed)}; "
+                            f"set it with --set {spec.method}.{name}=<one of them>")
     settings = policy_settings(suite, spec.task, p_over)
     on_cpu = spec.device == "cpu" or (spec.device == "auto" and not torch.cuda.is_available())
     if settings.diffusion.precision == "bf16" and method_cls.policy_family == "diffusion" and on_cpu:

@@ -52,6 +52,7 @@ def method_throughput(spec: TrialSpec, iterations: int = 2, warmup: int = 1) -> 
         method.train_iteration()
     while getattr(method, "warming_up", lambda: False)():  # off-policy: until its updates run
         method.train_iteration()
+    chunks = _count_chunk_steps(ctx.env)
     steps0, nfe0, before, t0 = ctx.counters.env_steps, ctx.policy.nfe, timing.snapshot(), time.perf_counter()
     for _ in range(iterations):
         method.train_iteration()
@@ -62,8 +63,60 @@ def method_throughput(spec: TrialSpec, iterations: int = 2, warmup: int = 1) -> 
     ctx.env.close()
     return {"suite": spec.suite, "task": spec.task, "method": spec.method, "budget": spec.budget,
             "iterations": iterations, "env_steps": steps, "wall_s": wall, "env_steps_per_s": steps / wall,
+            "chunk_steps": chunks[0] * ctx.env.num_envs, "act_steps": ctx.policy_spec.act_steps,
             "split_s": {k: split.get(k, 0.0) for k in timing.PHASES}, "nfe_per_env_step": nfe / max(steps, 1),
             "peak_rss_mb": peak_rss_mb()}
+
+
+def _count_chunk_steps(env) -> list[int]:
+    """Counts the training env's vector chunk steps from now on (in the returned list's one cell): an
+    iteration of n_steps chunk steps on n_envs envs plans n_envs x n_steps x act_steps env steps, as the
+    references count them, though an episode that ends inside a chunk executes fewer."""
+    count, step = [0], env.step_chunk
+
+    def counted(actions):
+        count[0] += 1
+        return step(actions)
+
+    env.step_chunk = counted
+    return count
+
+
+def trial_split(spec: TrialSpec) -> dict[str, Any]:
+    """One whole trial, as `bench run` runs it (evaluations and their schedule included), in this process:
+    its wall time split into the shared policy's build, training (env stepping, policy sampling, value /
+    log-prob passes, updates and the rest) and evaluation (its env stepping and sampling)."""
+    from bench.trial import run_trial
+
+    torch.set_num_threads(spec.threads)
+    before, t0 = timing.snapshot(), time.perf_counter()
+    res = run_trial(spec)
+    wall = time.perf_counter() - t0
+    if res.status != "ok":
+        return {"trial": spec.label, "budget": spec.budget, "error": res.error.splitlines()[0]}
+    got = timing.since(before)
+    build = res.records[0]["pretrain_s"]
+    evaluation = got.get("eval", 0.0)
+    train = {k: got.get(k, 0.0) for k in ("env", "sample", "value")}
+    train["update"] = wall - build - evaluation - sum(train.values())  # updates and the rest of the loop
+    last = res.records[-1]
+    return {"trial": spec.label, "budget": spec.budget, "env_steps": last["env_steps"], "wall_s": wall,
+            "build_s": build, "train_s": train, "eval_s": evaluation,
+            "eval_split_s": {k: got.get(f"eval/{k}", 0.0) for k in ("env", "sample")},
+            "eval_points": len(res.records), "eval_episodes": sum(r["eval_episodes"] for r in res.records),
+            "final_score": last["normalized_score"], "peak_rss_mb": peak_rss_mb()}
+
+
+def format_trial(r: dict[str, Any]) -> str:
+    if "error" in r:
+        return f"{r['trial']} ({r['budget']}): failed: {r['error']}"
+    t, e = r["train_s"], r["eval_split_s"]
+    return (f"{r['trial']} ({r['budget']}): {r['env_steps']:,} env steps in {r['wall_s']:,.0f} s "
+            f"({r['wall_s'] / 60:.1f} min): training {sum(t.values()):,.0f} s (env {t['env']:,.0f}, sampling "
+            f"{t['sample']:,.0f}, value {t['value']:,.0f}, updates and the rest {t['update']:,.0f}), evaluation "
+            f"{r['eval_s']:,.0f} s ({r['eval_points']} points, {r['eval_episodes']:,} episodes; env {e['env']:,.0f}, "
+            f"sampling {e['sample']:,.0f}), shared policy's build {r['build_s']:,.0f} s (0 when cached); "
+            f"peak RSS {r['peak_rss_mb']:,.0f} MB")
 
 
 def peak_rss_mb() -> float:
@@ -79,8 +132,8 @@ def peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
-def _in_subprocess(spec: TrialSpec, iterations: int) -> dict[str, Any]:
-    args = json.dumps({"spec": spec.__dict__, "iterations": iterations})
+def _in_subprocess(spec: TrialSpec, iterations: int, whole_trial: bool = False) -> dict[str, Any]:
+    args = json.dumps({"spec": spec.__dict__, "iterations": iterations, "trial": whole_trial})
     out = subprocess.run([sys.executable, "-m", "bench.perf", args], capture_output=True, text=True,
                          env={**os.environ, "OMP_NUM_THREADS": str(spec.threads)})
     if out.returncode != 0:
@@ -88,13 +141,34 @@ def _in_subprocess(spec: TrialSpec, iterations: int) -> dict[str, Any]:
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
+def run_trials(suite_name: str, tasks: list[str], methods: list[str], budget: str, overrides: tuple = (),
+               log=print) -> dict[str, Any]:
+    """`bench perf --trial`: one whole trial (seed 0) per task and method, each in a fresh process."""
+    from bench.numerics import machine_line
+
+    out: dict[str, Any] = {"machine": machine_line(1), "suite": suite_name, "budget": budget, "threads": 1,
+                           "trials": []}
+    log(out["machine"])
+    for task in tasks:
+        for m in methods:
+            row = _in_subprocess(TrialSpec(suite_name, task, m, 0, budget, overrides), 0, whole_trial=True)
+            row.setdefault("trial", f"{suite_name}/{task}/{m}/seed0")
+            row.setdefault("budget", budget)
+            out["trials"].append(row)
+            log(format_trial(row))
+    return out
+
+
 def run_perf(suite_name: str, tasks: list[str], methods: list[str], budget: str = "quick", iterations: int = 2,
              overrides: tuple = (), log=print) -> dict[str, Any]:
+    from bench.numerics import machine_line
     from bench.overrides import trial_config
     from bench.registry import SUITES
 
     suite = SUITES.get(suite_name)()
-    out: dict[str, Any] = {"suite": suite_name, "budget": budget, "threads": 1, "ceilings": {}, "methods": []}
+    out: dict[str, Any] = {"machine": machine_line(1), "suite": suite_name, "budget": budget, "threads": 1,
+                           "ceilings": {}, "methods": []}
+    log(out["machine"])
     for task in tasks:
         for name, switch in suite.speedups().items():
             off, on = _with_switch(switch, False, suite, task), _with_switch(switch, True, suite, task)
@@ -142,4 +216,5 @@ if __name__ == "__main__":  # one measurement in a fresh process: python -m benc
     req = json.loads(sys.argv[1])
     d = req["spec"]
     d["overrides"] = tuple(tuple(x) for x in d["overrides"])
-    print(json.dumps(method_throughput(TrialSpec(**d), req["iterations"])))
+    spec = TrialSpec(**d)
+    print(json.dumps(trial_split(spec) if req.get("trial") else method_throughput(spec, req["iterations"])))

@@ -33,44 +33,61 @@ SB3_MATCHED = (
 DPPO_REFERENCE = (("n_envs", "40"), ("n_steps", "500"), ("batch_size", "50000"), ("update_epochs", "5"),
                   ("ft_denoising_steps", "10"), ("policy.denoiser_dims", "512,512,512"),
                   ("policy.denoising_steps", "20"))
+HOPPER_ACT_STEPS = 4  # the gym suite's chunk (Ta 4, as the reference's)
 
 
-def sb3_vs_gaussian_ppo(rollouts: int = 2, log=print) -> dict[str, Any]:
+def whole_iterations(overrides: tuple, env_steps: int) -> tuple:
+    """The overrides with a budget of `env_steps`: a peer's iterations are its reference's whole ones,
+    never cut short by the budget it runs under (`smoke`, whose pretraining is the cheapest)."""
+    return (*overrides, ("budget.env_steps", str(env_steps)))
+
+
+def sb3_vs_gaussian_ppo(rollouts: int = 2, n_steps: int = 2048, log=print) -> dict[str, Any]:
+    """Whole rollouts of `n_steps` (SB3's 2,048, one env) with their updates, of both, after one warm-up
+    rollout each: equal env steps."""
     import gymnasium as gym
     from stable_baselines3 import PPO
     from stable_baselines3.common.logger import Logger
 
     torch.set_num_threads(1)
-    ours = method_throughput(TrialSpec("gym", "hopper", "gaussian_ppo", 0, "smoke", SB3_MATCHED), rollouts)
-    model = PPO("MlpPolicy", gym.make("Hopper-v5"), seed=0, device="cpu", verbose=0)
+    matched = tuple(kv for kv in SB3_MATCHED if kv[0] != "n_steps") + (("n_steps", str(n_steps)),)
+    over = whole_iterations(matched, n_steps * (rollouts + 1))
+    ours = method_throughput(TrialSpec("gym", "hopper", "gaussian_ppo", 0, "smoke", over), rollouts)
+    model = PPO("MlpPolicy", gym.make("Hopper-v5"), n_steps=n_steps, seed=0, device="cpu", verbose=0)
     model.set_logger(Logger(None, []))  # no /tmp/SB3-<date> folder per learn()
-    model.learn(2048)  # warm-up rollout + update, as ours had one
-    t0 = time.perf_counter()
-    model.learn(2048 * rollouts, reset_num_timesteps=False)
-    sb3 = 2048 * rollouts / (time.perf_counter() - t0)
+    model.learn(n_steps)  # warm-up rollout + update, as ours had one
+    t0, before = time.perf_counter(), model.num_timesteps
+    model.learn(n_steps * rollouts, reset_num_timesteps=False)
+    sb3_steps = model.num_timesteps - before
+    sb3 = sb3_steps / (time.perf_counter() - t0)
     out = {"ours_env_steps_per_s": ours["env_steps_per_s"], "sb3_env_steps_per_s": sb3,
-           "ratio": ours["env_steps_per_s"] / sb3, "ours_split_s": ours["split_s"]}
+           "ratio": ours["env_steps_per_s"] / sb3, "ours_split_s": ours["split_s"],
+           "ours_env_steps": ours["env_steps"], "sb3_env_steps": sb3_steps}
     log(f"Gaussian PPO vs SB3 PPO, Hopper-v5, identical hyperparameters: ours {out['ours_env_steps_per_s']:,.0f} "
         f"vs SB3 {sb3:,.0f} env steps/s (x{out['ratio']:.2f})")
     return out
 
 
-def dppo_reference_iteration(log=print, device: str = "cpu") -> dict[str, Any]:
-    """One DPPO iteration at the reference config, fp32 (the reference's precision) and with the opt-in
-    bf16 denoiser (policy.precision=bf16), measured one after the other in this process on `device`."""
+def dppo_reference_iteration(log=print, device: str = "cpu", shape: tuple = DPPO_REFERENCE) -> dict[str, Any]:
+    """One whole DPPO iteration at the reference config (`shape`: a smaller one for tests), fp32 (the
+    reference's precision) and with the opt-in bf16 denoiser (policy.precision=bf16), measured one after
+    the other in this process on `device`."""
     from bench.numerics import bf16_native
 
     out, (native, why) = {}, bf16_native()
+    cfg = dict(shape)
+    planned = int(cfg["n_envs"]) * int(cfg["n_steps"]) * HOPPER_ACT_STEPS
     for precision in ("fp32", "bf16"):
         if precision == "bf16" and device == "cpu" and not native:
             log(f"DPPO, reference Hopper config, bf16: not measured, {why} (bf16 would run slower than fp32)")
             continue
-        over = DPPO_REFERENCE + ((("policy.precision", "bf16"),) if precision == "bf16" else ())
+        over = whole_iterations(shape + ((("policy.precision", "bf16"),) if precision == "bf16" else ()), planned)
         r = method_throughput(TrialSpec("gym", "hopper", "dppo", 0, "smoke", over, device=device), iterations=1,
                               warmup=0)
         s = r["split_s"]
         log(f"DPPO, reference Hopper config, {precision} on {device}: {r['wall_s']:.1f} s per iteration of "
-            f"{r['env_steps']:,} env steps ({r['env_steps_per_s']:,.0f}/s): env {s['env']:.1f} s, "
+            f"{r['chunk_steps'] * r['act_steps']:,} env steps as the reference counts them ({r['env_steps']:,} "
+            f"executed, {r['env_steps_per_s']:,.0f}/s): env {s['env']:.1f} s, "
             f"sampling {s['sample']:.1f} s, value pass {s['value']:.1f} s, update {s['update']:.1f} s; "
             f"NFE/env step {r['nfe_per_env_step']:.1f}")
         out[precision] = r

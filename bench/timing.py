@@ -9,15 +9,29 @@ from contextlib import contextmanager
 
 PHASES = ("env", "sample", "value", "update")
 _totals: dict[str, float] = defaultdict(float)
+_scope = [""]  # the open scope's prefix ("eval/" inside scope("eval"))
 
 
 @contextmanager
 def phase(name: str):
-    t0 = time.perf_counter()
+    t0, key = time.perf_counter(), _scope[0] + name
     try:
         yield
     finally:
-        _totals[name] += time.perf_counter() - t0
+        _totals[key] += time.perf_counter() - t0
+
+
+@contextmanager
+def scope(name: str):
+    """A part of a trial apart from training (evaluation, checkpoints): its own total under `name`, and
+    the phases inside it under "name/phase", so that "env" and the others stay training's alone."""
+    t0, outer = time.perf_counter(), _scope[0]
+    _scope[0] = f"{outer}{name}/"
+    try:
+        yield
+    finally:
+        _scope[0] = outer
+        _totals[outer + name] += time.perf_counter() - t0
 
 
 def snapshot() -> dict[str, float]:

@@ -14,6 +14,7 @@ from typing import Any
 import torch
 
 import bench
+from bench import timing
 from bench.checkpoint import checkpoint_path, load_checkpoint, save_checkpoint
 from bench.curves import curve_row, run_name, trial_log
 from bench.data import Normalizer
@@ -124,17 +125,18 @@ def _run(spec: TrialSpec, t0: float):
         # evaluator's generator, passed explicitly), so differences between evaluation points are not
         # sampling noise
         te = time.perf_counter()
-        rets, succ, eval_steps = evaluator.run(
-            normalizer, lambda o: method.act(o, policy_spec.eval_deterministic, evaluator.generator))
-        norm = suite.normalized_score(spec.task, rets, succ)
-        common = COMMON_SAMPLERS[method.policy_family]
-        if common == method.eval_sampler:  # the method's own sampler is its family's common one
-            c_rets, c_succ, c_norm = rets, succ, norm
-        else:  # the same states and noise under the common sampler
-            parts = method.common_parts()
-            c_rets, c_succ, _ = evaluator.run(normalizer, lambda o: act_with(
-                policy, parts, o, evaluator.generator, policy_spec.eval_deterministic))
-            c_norm = suite.normalized_score(spec.task, c_rets, c_succ)
+        with timing.scope("eval"):
+            rets, succ, eval_steps = evaluator.run(
+                normalizer, lambda o: method.act(o, policy_spec.eval_deterministic, evaluator.generator))
+            norm = suite.normalized_score(spec.task, rets, succ)
+            common = COMMON_SAMPLERS[method.policy_family]
+            if common == method.eval_sampler:  # the method's own sampler is its family's common one
+                c_rets, c_succ, c_norm = rets, succ, norm
+            else:  # the same states and noise under the common sampler
+                parts = method.common_parts()
+                c_rets, c_succ, _ = evaluator.run(normalizer, lambda o: act_with(
+                    policy, parts, o, evaluator.generator, policy_spec.eval_deterministic))
+                c_norm = suite.normalized_score(spec.task, c_rets, c_succ)
         nfe_eval += policy.nfe - nfe_before
         records.append({
             "eval_index": len(records), "iteration": iteration, "env_steps": counters.env_steps,

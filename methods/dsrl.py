@@ -80,6 +80,7 @@ class DSRL(OffPolicyMethod):
         "toy": {"learning_starts": 64, "utd": 0.1, "noise_critic_steps": 2, "net_dims": (64, 64)},
     }
     config_ranges = {"noise_bound": (0.1, 10.0), "utd": (1e-3, 100.0), "ddim_steps": (1, 1000)}
+    config_choices = {"combine": ("min", "mean")}
 
     def __init__(self, cfg: DSRLConfig, ctx):
         super().__init__(cfg, ctx)

@@ -250,6 +250,27 @@ def test_perf_command_writes_its_table(capfd, tmp_path):
         assert set(r["split_s"]) == {"env", "sample", "value", "update"}
     assert rows["dppo"]["nfe_per_env_step"] > rows["gaussian_ppo"]["nfe_per_env_step"] > 0
     assert "raw env ceiling" in stdout and "of ceiling" in stdout
+    assert stdout.splitlines()[0] == data["machine"] and data["machine"].startswith("machine: ")
+
+
+def test_perf_trial_mode_times_one_whole_trial_and_splits_it(capfd, tmp_path):
+    """`bench perf --trial`: one whole trial, evaluations included, its time split into the build,
+    training's phases and evaluation (whose env stepping and sampling are kept out of training's)."""
+    out = tmp_path / "perf.json"
+    rc, stdout, err = cli(capfd, "perf", "--trial", "--suite", "toy", "--tasks", "bandit", "--methods", "dppo",
+                          "--budget", "smoke", "--json", out)
+    assert rc == 0, err
+    data = json.loads(out.read_text())
+    (row,) = data["trials"]
+    budget = BUDGETS["smoke"]
+    assert "error" not in row and row["env_steps"] >= budget.env_steps
+    assert row["eval_points"] == budget.env_steps // budget.eval_every + 1
+    assert row["eval_episodes"] == row["eval_points"] * budget.eval_episodes
+    train, ev = row["train_s"], row["eval_split_s"]
+    assert all(v >= 0 for v in train.values()) and train["env"] > 0 and train["sample"] > 0
+    assert 0 < ev["env"] + ev["sample"] <= row["eval_s"] < row["wall_s"]
+    assert abs(row["build_s"] + sum(train.values()) + row["eval_s"] - row["wall_s"]) < 1e-6
+    assert stdout.splitlines()[0] == data["machine"] and "toy/bandit/dppo/seed0 (smoke)" in stdout
 
 
 # ---------------------------------------------------------------------------------------------
