@@ -94,6 +94,8 @@ def _parser() -> argparse.ArgumentParser:
     ev.add_argument("--episodes", default=None, help="default: the trial's evaluation episodes")
     ev.add_argument("--seed", default=None, help="noise seed (default: the trial's seed)")
     ev.add_argument("--protocol", default="bench", choices=["bench", "official"])
+    ev.add_argument("--threads", default="1", help="torch threads (default 1, as trials run: another count "
+                                                   "changes the last bits of the policy's sums)")
     ev.add_argument("--video", default=None, metavar="DIR",
                     help="also render the first evaluation episodes offscreen to DIR as MP4 "
                          "(<results>/videos/ is linked by bench report)")
@@ -146,9 +148,11 @@ def cmd_list(args) -> None:
     print("methods:")
     for n, m in methods.items():
         print(f"  {n:14s} policy: {m['policy_family']:9s} evaluated with: {m['eval_sampler']}")
-    print("budgets:")
+    print("budgets (env steps per trial and between evaluations, as each suite scales them):")
     for n, b in budgets.items():
-        print(f"  {n:9s} env_steps {b['env_steps']:>10,}  eval every {b['eval_every']:,}  seeds {b['seeds']}")
+        per_suite = ", ".join(f"{sn} {s['budgets'][n]['env_steps']:,} / {s['budgets'][n]['eval_every']:,}"
+                              for sn, s in suites.items())
+        print(f"  {n:9s} seeds {b['seeds']}: {per_suite}")
 
 
 def cmd_run(args) -> int:
@@ -224,7 +228,8 @@ def cmd_report(args) -> None:
     except ValueError:
         raise UserError(f"--seed must be an integer, got {args.seed!r}") from None
     out = generate([Path(d) for d in args.results], Path(args.out), reps=reps, seed=seed, basis=args.scores)
-    print(f"wrote {out['markdown']}, {out['html']}, {out['csv']}, {out['json']} and {out['figures']}/")
+    files = [out["markdown"], out["html"], out["csv"], out["json"], *out["diagnostics"]]
+    print(f"wrote {', '.join(map(str, files))} and {out['figures']}/")
 
 
 def cmd_merge(args) -> None:
@@ -305,6 +310,9 @@ def cmd_eval(args) -> int:
         seed = None if args.seed is None else int(args.seed)
     except ValueError:
         raise UserError(f"--seed must be an integer, got {args.seed!r}") from None
+    import torch
+
+    torch.set_num_threads(_positive_int(args.threads, "--threads"))  # as the trial did, so that it reproduces
     run = official_evaluate_policy if args.protocol == "official" else evaluate_policy
     out = run(args.policy, args.suite, args.task, episodes, seed)
     if args.video:

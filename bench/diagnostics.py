@@ -62,7 +62,9 @@ def figure(curves: pd.DataFrame, title: str):
             if not runs:
                 continue
             grid, med, lo, hi = metric_bands(runs)
-            ax.plot(grid, med, color=cols[task], label=f"{task} ({len(runs)} run{'' if len(runs) == 1 else 's'})")
+            lone = min(len(x) for x, _ in runs) < 2  # a one-iteration run: a line of one point is invisible
+            ax.plot(grid, med, color=cols[task], marker="o" if lone else None,
+                    label=f"{task} ({len(runs)} run{'' if len(runs) == 1 else 's'})")
             ax.fill_between(grid, lo, hi, color=cols[task], alpha=0.2, linewidth=0)
         ax.set_title(name)
         ax.set_xlabel("env steps")

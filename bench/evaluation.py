@@ -5,6 +5,7 @@ success."""
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Callable
 
 import numpy as np
@@ -115,7 +116,9 @@ def official_evaluate_policy(path, suite_name: str | None = None, task: str | No
     policy, suite, task, seed = _target(path, suite_name, task, seed)
     policy.seed(derive_seed(suite.name, task, seed, "official-eval-noise"))
     episodes = episodes or 50
-    out = suite.official_evaluation(task, PolicyAgent(policy), episodes, seed)
+    with warnings.catch_warnings():  # the reference evaluator's env checker on the simulator's own spaces
+        warnings.filterwarnings("ignore", category=UserWarning, module=r"gymnasium\.utils\.passive_env_checker")
+        out = suite.official_evaluation(task, PolicyAgent(policy), episodes, seed)
     score = 100.0 * out["success_rate"] if suite.spec(task).score == "success" else float("nan")
     return {"suite": suite.name, "task": task, "seed": seed, "protocol": "official", "normalized_score": score,
             **out}

@@ -348,6 +348,7 @@ def generate(results_dirs: Path | list[Path], out_dir: Path, reps: int = stats.D
 
     curves = [load_curves(d) for d in dirs]
     curves = [c for c in curves if len(c)]
-    write_page(pd.concat(curves, ignore_index=True) if curves else pd.DataFrame(), out_dir)
+    diagnostics = write_page(pd.concat(curves, ignore_index=True) if curves else pd.DataFrame(), out_dir)
     return {"markdown": out_dir / "leaderboard.md", "html": out_dir / "leaderboard.html",
-            "csv": out_dir / "aggregates.csv", "json": out_dir / "aggregates.json", "figures": fig_dir}
+            "csv": out_dir / "aggregates.csv", "json": out_dir / "aggregates.json", "figures": fig_dir,
+            "diagnostics": diagnostics}

@@ -9,6 +9,7 @@ import math
 import os
 import signal
 import subprocess
+import sys
 import threading
 import time
 from dataclasses import dataclass, field, replace
@@ -275,6 +276,8 @@ def _probe_address(address: str, timeout: float = 3.0) -> None:
 def _run_ray(todo, rev, workers, address, gpus, on_result, prog, stop: StopRequest, max_retries: int = 2):
     os.environ.setdefault("RAY_AUTH_MODE", "disabled")
     os.environ.setdefault("RAY_DEDUP_LOGS", "0")
+    if not sys.stderr.isatty():  # no colour codes in a redirected log
+        os.environ.setdefault("RAY_COLOR_PREFIX", "0")
     try:
         import ray
     except ImportError:

@@ -51,6 +51,10 @@ def test_list_text(capfd):
     for name in SUITES.names():
         for task in SUITES.get(name).tasks:
             assert task in out
+    quick = next(line for line in out.splitlines() if line.strip().startswith("quick"))
+    for name in SUITES.names():  # each suite's own scaling of the budget, not the unscaled one
+        eff = SUITES.get(name)().budget(BUDGETS["quick"])
+        assert f"{name} {eff.env_steps:,} / {eff.eval_every:,}" in quick
 
 
 def test_list_json(capfd):

@@ -95,10 +95,22 @@ def test_metric_runs_keep_every_reported_iteration():
     assert np.array_equal(runs[1][0], [1, 3]) and np.array_equal(runs[1][1], [1.0, 2.0])
 
 
-def test_report_writes_a_diagnostics_page_per_suite_and_method(tmp_path):
+def test_a_one_iteration_run_is_drawn_as_a_point():
+    from bench.diagnostics import figure
+
+    curves = pd.DataFrame({"trial_id": ["a", "b"], "task": ["t", "t"], "env_steps": [8, 8], "nfe": [1.0, 2.0],
+                           "grad_steps": [3, 4], "pg_loss": [0.5, 0.7]})
+    lines = [line for ax in figure(curves, "one iteration").axes for line in ax.lines]
+    assert lines and all(line.get_marker() == "o" for line in lines)
+
+
+def test_report_writes_a_diagnostics_page_per_suite_and_method(tmp_path, capfd):
     results, out = tmp_path / "r", tmp_path / "rep"
     assert main(SWEEP + ["--results", str(results)]) == 0
+    capfd.readouterr()
     assert main(["report", "--results", str(results), "--out", str(out), "--reps", "50"]) == 0
+    wrote = capfd.readouterr().out.strip().splitlines()[-1]
+    assert wrote.startswith("wrote ") and all(str(out / f) in wrote for f in ("diagnostics.md", "diagnostics.html"))
     page = (out / "diagnostics.md").read_text()
     for method in ("dppo", "grpo"):
         assert f"## toy / smoke / {method}" in page

@@ -5,7 +5,11 @@ and a damaged or tampered file gets one line and exit code 2, never unpickled.""
 from __future__ import annotations
 
 import json
+import os
 import pickle
+import subprocess
+import sys
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -135,7 +139,15 @@ def test_metaworld_official_and_bench_protocols_agree(tmp_path, capfd):
     assert main(["run", "--suite", "metaworld", "--tasks", "reach-v3", "--methods", "gaussian_ppo", "--seeds", "1",
                  "--budget", "smoke", "--scheduler", "serial", "--results", str(results)]) == 0
     path = results / json.loads(_final_rows(results).iloc[0].meta)["policy_file"]
-    ours, official = evaluate_policy(path, episodes=50), official_evaluate_policy(path, episodes=50)
+    # `bench eval` reproduces the trial in a process whose threads nobody pinned (torch's default here)
+    env = {k: v for k, v in os.environ.items() if k not in ("OMP_NUM_THREADS", "MKL_NUM_THREADS")}
+    got = subprocess.run([sys.executable, "-m", "bench.cli", "eval", "--policy", str(path), "--json"], env=env,
+                         capture_output=True, text=True, check=True)
+    assert json.loads(got.stdout)["reproduces_trial"], got.stdout
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        ours, official = evaluate_policy(path, episodes=50), official_evaluate_policy(path, episodes=50)
+    assert not [w for w in caught if "passive_env_checker" in w.filename]  # gymnasium's checker stays quiet
     p = (ours["success_rate"] + official["success_rate"]) / 2
     assert abs(ours["success_rate"] - official["success_rate"]) <= 3 * math.sqrt(2 * p * (1 - p) / 50) + 1e-9
     assert main(["eval", "--policy", str(path), "--protocol", "official", "--episodes", "30"]) == 2

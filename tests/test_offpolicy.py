@@ -135,8 +135,9 @@ def test_dsrl_trains_the_noise_policy_and_leaves_the_base_policy_unchanged():
     ctx.env.close()
 
 
-@pytest.mark.parametrize("setting", ["dsrl.noise_bound=0", "dsrl.utd=0", "sac.utd=1000"])
-def test_an_out_of_range_setting_is_one_line_and_exit_2(setting, tmp_path, capfd):
+@pytest.mark.parametrize("setting", ["dsrl.noise_bound=0", "dsrl.utd=0", "sac.utd=1000", "dsrl.combine=max",
+                                     "rsm.warmup=random"])
+def test_an_out_of_range_or_unknown_setting_is_one_line_and_exit_2(setting, tmp_path, capfd):
     rc = main(["run", "--suite", "toy", "--tasks", "bandit", "--methods", setting.split(".")[0], "--budget", "smoke",
                "--set", setting, "--results", str(tmp_path / "r"), "--scheduler", "serial"])
     err = capfd.readouterr().err.strip().splitlines()
