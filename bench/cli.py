@@ -208,6 +208,8 @@ def cmd_run(args) -> int:
         print(f"stopped by {name}: {summary.ran} trials finished ({summary.failed} failed) and saved, "
               f"{summary.not_run} not finished; rerun the same command to resume", flush=True)
         return 128 + int(summary.stopped_by)
+    for line in summary.scores:
+        print(line)
     print(f"done: {summary.ran} ran, {summary.failed} failed; results in {args.results}/")
     if summary.failed:
         for label in summary.failed_trials:

@@ -17,8 +17,9 @@ class Ticker:
     every `every_s` seconds, with the elapsed time and, from the rate
     so far, the time left if all `total` units run (an upper bound when the work may stop early)."""
 
-    def __init__(self, what: str, total: int, unit: str, every_s: float = 15.0):
+    def __init__(self, what: str, total: int, unit: str, every_s: float = 15.0, upper_bound: bool = True):
         self.what, self.total, self.unit, self.every_s = what, total, unit, every_s
+        self.left_word = "at most ~" if upper_bound else "~"
         self.t0 = self.last = time.perf_counter()
 
     def tick(self, done: int, detail: str = "") -> None:
@@ -30,4 +31,4 @@ class Ticker:
         left = elapsed / max(done, 1) * (self.total - done)
         tail = f"; {detail}" if detail else ""
         note(f"{self.what}: {done:,}/{self.total:,} {self.unit}, {elapsed:.0f} s, "
-             f"at most ~{left:.0f} s left{tail}")
+             f"{self.left_word}{left:.0f} s left{tail}")

@@ -163,11 +163,12 @@ def run_sweep(grid: list[TrialSpec], results_dir: Path, scheduler: str = "ray", 
         grid = [replace(s, checkpoint_dir=ckpt_dir, log_dir=str(results_dir / "logs") if s.log else "",
                         export_dir=str(results_dir / "policies")) for s in grid]
         hashes = {s: config_hash(s) for s in grid}
-        todo = [s for s in grid if res.trial_id({**s.__dict__, "config_hash": hashes[s]}) not in done_ids]
+        ids = {s: res.trial_id({**s.__dict__, "config_hash": hashes[s]}) for s in grid}
+        todo = [s for s in grid if ids[s] not in done_ids]
         log(f"{len(grid)} trials: {len(grid) - len(todo)} already done, {len(todo)} to run "
             f"({scheduler}) -> {results_dir}")
         if not todo:
-            return SweepSummary(len(grid))
+            return SweepSummary(len(grid), scores=start_to_final(table, set(ids.values())))
         rev = git_revision()
         prog = _progress(todo, results_dir, 1 if scheduler == "serial" else (workers or os.cpu_count() or 1))
 
@@ -202,7 +203,7 @@ def run_sweep(grid: list[TrialSpec], results_dir: Path, scheduler: str = "ray", 
             if ckpt is not None:
                 ckpt.unlink(missing_ok=True)  # only after its rows are safely on disk
             secs = result.seconds if math.isfinite(result.seconds) else 0.0
-            status = "ok" if ok else f"FAILED: {result.first_error_line}"
+            status = f"ok, score {score_change(result.records)}" if ok else f"FAILED: {result.first_error_line}"
             if result.resumed_at is not None:
                 status += f", resumed from its checkpoint at env step {result.resumed_at}"
             if result.meta.get("attempts", 1) > 1:
@@ -230,7 +231,30 @@ def run_sweep(grid: list[TrialSpec], results_dir: Path, scheduler: str = "ray", 
         finally:
             stop.restore()
         return SweepSummary(len(grid), prog.done + prog.failed, prog.failed, failed_trials, stop.signum,
-                            len(todo) - prog.done - prog.failed, disk_full)
+                            len(todo) - prog.done - prog.failed, disk_full, start_to_final(table, set(ids.values())))
+
+
+def score_change(records: list[dict[str, Any]]) -> str:
+    """A trial's evaluations -> "start -> final" of its normalized score."""
+    return f"{records[0]['normalized_score']:.1f} -> {records[-1]['normalized_score']:.1f}"
+
+
+def start_to_final(table, ids: set[str]) -> list[str]:
+    """The sweep's finished trials (`ids` in the results table) -> the lines of a closing table: per
+    (suite, task, method), the mean normalized score over seeds at env step 0 and at the final
+    evaluation, each seed's beside it (a summary to read, not a test: `bench report` has the statistics)."""
+    df = table[table["trial_id"].isin(ids) & (table["status"] == "ok")].sort_values(["trial_id", "eval_index"])
+    if not len(df):
+        return []
+    ends = df.groupby("trial_id").agg(suite=("suite", "first"), task=("task", "first"), method=("method", "first"),
+                                      seed=("seed", "first"), start=("normalized_score", "first"),
+                                      final=("normalized_score", "last"))
+    lines = ["normalized score, env step 0 -> final evaluation (mean over seeds; each seed's in brackets):"]
+    for (suite, task, method), g in ends.sort_values("seed").groupby(["suite", "task", "method"], sort=True):
+        seeds = ", ".join(f"{a:.1f} -> {b:.1f}" for a, b in zip(g["start"], g["final"]))
+        lines.append(f"  {suite}/{task:<18s} {method:<14s} {len(g)} seed{'s' if len(g) > 1 else ' '}  "
+                     f"{g['start'].mean():5.1f} -> {g['final'].mean():5.1f}  ({seeds})")
+    return lines
 
 
 def _progress(todo: list[TrialSpec], results_dir: Path, workers: int) -> Progress:

@@ -83,3 +83,4 @@ class SweepSummary:
     stopped_by: int | None = None
     not_run: int = 0
     disk_full: str = ""
+    scores: list[str] = field(default_factory=list)  # the closing table's lines (bench.scheduler.start_to_final)

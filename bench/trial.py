@@ -26,11 +26,14 @@ from bench.method import COMMON_SAMPLERS, EVAL_SAMPLER, TrialContext
 from bench.numerics import cpu_model, fingerprint
 from bench.overrides import config_hash, resolve_trial  # noqa: F401 (config_hash: re-exported)
 from bench.pretrain import build_policy, pretrain
+from bench.progress import Ticker
 from bench.results import trial_id
 from bench.rollout import Counters
 from bench.seeding import derive_seed, seed_everything
 from bench.spec import TrialResult, TrialSpec
 from bench.suite import state_from_tensors, wrap_env
+
+PROGRESS_EVERY_S = 30.0  # seconds between a running trial's progress lines (stderr, forwarded by Ray)
 
 
 def versions() -> dict[str, str]:
@@ -175,10 +178,15 @@ def _run(spec: TrialSpec, t0: float):
         curve = saved.get("curve", [])
         t0 = time.perf_counter() - saved["wall_s"]
         resume_exact = ctx.restore_training_state(state_from_tensors(saved.get("training")), len(records) - 1)
+    ticker = Ticker(spec.label, budget.env_steps, "env steps", every_s=PROGRESS_EVERY_S, upper_bound=False)
+    planned = -(-budget.env_steps // max(1, method.env_steps_per_iteration(cfg, policy_spec)))  # a lower bound
     with trial_log(spec.log, spec.log_dir, run_name(tid), {**asdict(cfg), "config_hash": chash}, curve) as log:
+        if log and saved is None:
+            log.log_eval(records[0])  # the pretrained policy's evaluation, at env step 0
         while counters.env_steps < budget.env_steps:
             metrics = method.train_iteration()
             iteration += 1
+            ticker.tick(counters.env_steps, progress_detail(iteration, planned, metrics, records[-1]))
             bad = [k for k, v in metrics.items() if not math.isfinite(v)]
             if bad:
                 raise FloatingPointError(f"non-finite {', '.join(bad)} at iteration {iteration}")
@@ -207,6 +215,17 @@ def _run(spec: TrialSpec, t0: float):
             "pretrain": pre_info, "eval_rule": suite.eval_rule, "budget_spec": asdict(budget),
             "resume_exact": resume_exact, **files}
     return records, meta, (None if saved is None else saved["counters"]["env_steps"]), curve
+
+
+def progress_detail(iteration: int, planned: int, metrics: dict[str, float], last_eval: dict[str, Any]) -> str:
+    """The tail of a trial's progress line: the iteration, the last training episodes, the latest evaluation."""
+    parts = [f"iteration {iteration}/{'' if iteration > planned else '≥'}{max(planned, iteration)}"]
+    if "train_return" in metrics:
+        parts.append(f"training return {metrics['train_return']:.3g}")
+    if "train_success" in metrics:
+        parts.append(f"success {metrics['train_success']:.2f}")
+    parts.append(f"latest evaluation {last_eval['normalized_score']:.1f} at env step {last_eval['env_steps']:,}")
+    return ", ".join(parts)
 
 
 def export(spec: TrialSpec, ctx, stem: str, family: str, parts, provenance: dict[str, Any]) -> str:

@@ -42,7 +42,7 @@ def test_every_iteration_is_recorded_and_streamed_to_csv_and_tensorboard(tmp_pat
         assert {f"train/{m}" for m in metrics} | {"progress/grad_steps", "eval/normalized_score"} <= tags
         assert [e.step for e in acc.Scalars(f"train/{metrics[0]}")] == list(rows["env_steps"])
         assert [e.step for e in acc.Scalars("eval/normalized_score")] == \
-            list(table[(table.trial_id == tid) & (table.eval_index > 0)].sort_values("eval_index")["env_steps"])
+            list(table[table.trial_id == tid].sort_values("eval_index")["env_steps"])  # the pretrained one at 0 too
         assert any(t.startswith("config") for t in acc.Tags()["tensors"])  # the effective config as text
 
 
@@ -150,4 +150,5 @@ def test_wandb_logger_calls_follow_the_wandb_api_offline(tmp_path, monkeypatch):
     train = [c for c in calls if c[0] == "log" and any(k.startswith("train/") for k in c[1])]
     assert [c[2] for c in train] == list(curve["env_steps"])
     evals = [c for c in calls if c[0] == "log" and "eval/normalized_score" in c[1]]
-    assert len(evals) == len(res.load(results)) - 1 and calls[-1] == ("finish",)
+    assert [c[2] for c in evals] == sorted(res.load(results)["env_steps"]) and evals[0][2] == 0
+    assert calls[-1] == ("finish",)

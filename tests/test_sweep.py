@@ -91,6 +91,32 @@ def test_serial_table(serial):
     assert not list(results.glob(".*.tmp"))
 
 
+def test_each_trial_line_and_the_closing_table_carry_start_and_final_scores(serial):
+    _, df, out = serial
+    ends = df.sort_values("eval_index").groupby("trial_id")["normalized_score"].agg(["first", "last"])
+    for task in TOY_TASKS:
+        for seed in range(2):
+            tid = df[(df.task == task) & (df.seed == seed)]["trial_id"].iloc[0]
+            start, final = ends.loc[tid]
+            assert re.search(rf"toy/{task}/gaussian_ppo/seed{seed} ok, score {start:.1f} -> {final:.1f} ", out), out
+        g = ends.loc[df[df.task == task]["trial_id"].unique()]
+        row = next(line for line in out.splitlines() if line.startswith(f"  toy/{task} "))
+        assert f"{g['first'].mean():5.1f} -> {g['last'].mean():5.1f}" in row and "2 seeds" in row
+
+
+def test_a_running_trial_prints_its_progress(tmp_path, monkeypatch, capfd):
+    """At most every PROGRESS_EVERY_S (30 s; 0 here): env steps, iteration, training return, the latest evaluation."""
+    import bench.trial
+
+    monkeypatch.setattr(bench.trial, "PROGRESS_EVERY_S", 0.0)
+    assert main(["run", "--suite", "toy", "--tasks", "bandit", "--methods", "dppo", "--seeds", "1", "--budget",
+                 "smoke", "--scheduler", "serial", "--results", str(tmp_path / "r")]) == 0
+    lines = [x for x in capfd.readouterr().err.splitlines() if x.startswith("bench: toy/bandit/dppo/seed0: ")]
+    assert lines, "no progress line"
+    assert re.search(rf"/{SMOKE_STEPS:,} env steps, \d+ s, ~\d+ s left; iteration 1/\S+, training return \S+, "
+                     r"success \S+, latest evaluation \S+ at env step 0$", lines[0]), lines[0]
+
+
 def test_rerun_runs_nothing(serial):
     results, df, _ = serial
     before = (results / RESULTS_FILE).read_bytes()
