@@ -10,40 +10,49 @@ import sys
 from dataclasses import asdict
 from pathlib import Path
 
+from bench.cli_help import EXAMPLES, HelpFormatter, package_version
 from bench.errors import UserError
 
 
 class _Parser(argparse.ArgumentParser):
+    def __init__(self, *args, **kwargs):
+        kwargs.setdefault("formatter_class", HelpFormatter)
+        super().__init__(*args, **kwargs)
+
     def error(self, message):  # argparse's own errors: one line, exit 2
         raise UserError(f"{message} (see `{self.prog} --help`)")
 
 
 def _parser() -> argparse.ArgumentParser:
     p = _Parser(prog="bench", description="Benchmark RL fine-tuning methods for diffusion policies.")
+    p.add_argument("--version", action="version", version=f"bench (diffrl-bench) {package_version()}")
     sub = p.add_subparsers(dest="cmd", parser_class=_Parser, required=True)
 
     ls = sub.add_parser("list", help="suites, tasks, methods and budgets")
     ls.add_argument("--json", action="store_true")
 
     run = sub.add_parser("run", help="run a sweep (resumes an existing results directory)")
-    run.add_argument("--suite", required=True)
+    run.add_argument("--config", default=None, metavar="FILE",
+                     help="a TOML file with these flags' values and a [set] table (flags given here win)")
+    run.add_argument("--suite", default=None, help="required, here or in --config: toy, gym, metaworld, robosuite")
     run.add_argument("--tasks", default=None, help="a,b or all (default: the suite's default tasks)")
-    run.add_argument("--methods", required=True, help="m1,m2 or all")
+    run.add_argument("--methods", default=None, help="required, here or in --config: m1,m2 or all")
     run.add_argument("--seeds", default=None, help="number of seeds (default: the budget's)")
-    run.add_argument("--budget", default="quick")
-    run.add_argument("--results", default="results")
+    run.add_argument("--budget", default=None, help="smoke, quick, standard or paper (default: quick)")
+    run.add_argument("--results", default=None, help="results directory (default: results)")
     run.add_argument("--workers", type=int, default=None, help="concurrent trials (default: CPU count)")
-    run.add_argument("--ray-address", default=None)
-    run.add_argument("--scheduler", default="ray", choices=["ray", "serial"])
+    run.add_argument("--ray-address", default=None, help="join this Ray cluster (default: start a local one)")
+    run.add_argument("--scheduler", default=None, choices=["ray", "serial"], help="(default: ray)")
     run.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
                      help="override a setting: key (every method that has it), method.key, or policy.key")
-    run.add_argument("--threads", type=int, default=1, help="torch threads per trial")
-    run.add_argument("--gpus-per-trial", type=float, default=0.0)
+    run.add_argument("--threads", type=int, default=None, help="torch threads per trial (default: 1)")
+    run.add_argument("--gpus-per-trial", type=float, default=0.0, help="GPUs each trial reserves (default: 0)")
     run.add_argument("--memory-per-trial", type=float, default=None, metavar="MB",
                      help="resident-memory limit of each trial's process: a trial over it becomes a failed row "
                           "(with Ray also a scheduling reservation)")
-    run.add_argument("--device", default="auto",
-                     help="where each trial's networks run: auto (cuda when available), cpu, cuda, cuda:N")
+    run.add_argument("--device", default=None,
+                     help="where each trial's networks run: auto (cuda when available; the default), cpu, cuda, "
+                          "cuda:N")
     run.add_argument("--log", action="append", default=[], metavar="LOGGER",
                      help="stream per-iteration metrics: tensorboard, wandb (offline unless WANDB_MODE says), csv; "
                           "repeat or comma-separate for several; under <results>/logs/<trial>/")
@@ -101,6 +110,8 @@ def _parser() -> argparse.ArgumentParser:
                          "(<results>/videos/ is linked by bench report)")
     ev.add_argument("--video-episodes", default="3", metavar="K")
     ev.add_argument("--json", action="store_true")
+    for name, parser in sub.choices.items():
+        parser.epilog = "examples:\n" + "\n".join(f"  {line}" for line in EXAMPLES[name])
     return p
 
 
@@ -159,8 +170,10 @@ def cmd_run(args) -> int:
     from bench.config import get_budget, parse_sets
     from bench.overrides import resolve_budget
     from bench.registry import METHODS, SUITES
+    from bench.runconfig import effective_line, merge_run_args, read_run_config
     from bench.scheduler import build_grid, run_sweep
 
+    merge_run_args(args, read_run_config(args.config) if args.config else {})
     suite = SUITES.get(args.suite)()
     get_budget(args.budget)
     sets = parse_sets(args.sets)
@@ -186,6 +199,8 @@ def cmd_run(args) -> int:
     loggers = parse_loggers(args.log)
     grid = build_grid(args.suite, tasks, methods, seeds, args.budget, sets, args.threads, args.device,
                       args.memory_per_trial, loggers)
+    if not args.json:
+        print(effective_line(args), flush=True)
     if args.dry_run:
         from bench.plan import format_plan, plan, to_json
 
