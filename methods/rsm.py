@@ -48,7 +48,8 @@ class RSMConfig:
     utd: float = 0.2  # one update per vector step of 5 envs
     batch_size: int = 256
     buffer_size: int = 1_000_000
-    learning_starts: int = 30_000  # transitions before the first update (reference: uniform random actions)
+    learning_starts: int = 30_000  # transitions before the first update
+    warmup: str = "uniform"  # how they are collected: "uniform" random chunks (the reference) or "pretrained"
     lr: float = 3e-4  # critics, and the policy until lr_decay_begin
     lr_final: float = 3e-5  # the policy's rate, reached linearly between lr_decay_begin and lr_decay_end
     lr_decay_begin: int = 25_000  # updates
@@ -86,6 +87,7 @@ class RSM(OffPolicyMethod):
     }
     config_ranges = {"utd": (1e-4, 100.0), "particles": (1, 1024), "candidates": (1, 4096), "weight_scale": (1e-6, 1e6),
                      "alpha_init": (1e-6, 1e3), "delay_update": (1, 10_000), "alpha_every": (1, 10**9)}
+    config_choices = {"warmup": ("uniform", "pretrained")}
 
     def __init__(self, cfg: RSMConfig, ctx):
         super().__init__(cfg, ctx)
@@ -130,8 +132,12 @@ class RSM(OffPolicyMethod):
 
     @torch.no_grad()
     def warmup_step(self, obs):
-        """The pretrained policy itself: one sample each, no choice by the critics, which know nothing yet."""
-        chunk = self.best_of(obs, self.target_net, n=1)
+        """Uniform random chunks over the action box (the reference), or the pretrained policy itself: one
+        sample each, no choice by the critics, which know nothing yet."""
+        if self.cfg.warmup == "uniform":
+            chunk = torch.rand(obs.shape[0], *self.actor.shape, generator=self.ctx.generator) * 2 - 1
+        else:
+            chunk = self.best_of(obs, self.target_net, n=1)
         return chunk, chunk[:, : self.ctx.policy_spec.act_steps]
 
     def eval_parts(self) -> EvalParts:
