@@ -2,8 +2,10 @@
 
 Rules (written into the report):
 - A trial's score is the normalized score of its *final* evaluation (the last eval_index), never best-so-far.
-- Trials are compared within a (suite, budget) group. If the same (suite, budget, task, method, seed) appears
-  under several config hashes, the last finished trial is used and the others are listed as superseded.
+- Trials are compared within a (suite, budget) group. A trial given settings (`--set`, `--sweep`) is a variant,
+  its own row, named by the method and those settings (`grpo[actor_lr=1e-5]`). If the same (suite, budget, task,
+  method, variant, seed) appears under several config hashes (the code's defaults changed between them), the
+  last finished trial is used and the others are listed as superseded.
 - A method's score matrix needs the same runs on every task: it uses the seeds that finished on *every* task of
   the group. Runs of other seeds are listed as dropped; a method with no score on some task is left out of the
   aggregates (listed, with the reason). The per-task table uses every finished seed of its cell.
@@ -24,6 +26,7 @@ import numpy as np
 import pandas as pd
 
 from bench import stats
+from bench.results import method_labels
 
 AXES = {"env_steps": "env steps", "wall_s": "wall-clock seconds after the first evaluation",
         "nfe": "NFE (training forward passes per sample)"}
@@ -227,6 +230,7 @@ def on_basis(df: pd.DataFrame, basis: str) -> pd.DataFrame:
 def analyze(df: pd.DataFrame, reps: int, seed: int, basis: str = "common") -> Analysis:
     """Everything the report shows, as plain tables and arrays, scored under `basis` (`on_basis`)."""
     df = with_overall(on_basis(df, basis))
+    df = df.assign(method=method_labels(df))  # a trial given other settings is its own row (a variant)
     final, superseded = final_rows(df)
     groups = build_groups(df, final)
     curves = run_curves(df, final)

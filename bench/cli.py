@@ -45,6 +45,8 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--scheduler", default=None, choices=["ray", "serial"], help="(default: ray)")
     run.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
                      help="override a setting: key (every method that has it), method.key, or policy.key")
+    run.add_argument("--sweep", dest="sweeps", action="append", default=[], metavar="KEY=a,b,c",
+                     help="run each value as its own variant (a --set key; repeat for a grid of them)")
     run.add_argument("--threads", type=int, default=None, help="torch threads per trial (default: 1)")
     run.add_argument("--gpus-per-trial", type=float, default=0.0, help="GPUs each trial reserves (default: 0)")
     run.add_argument("--memory-per-trial", type=float, default=None, metavar="MB",
@@ -170,7 +172,7 @@ def cmd_run(args) -> int:
     from bench.config import get_budget, parse_sets
     from bench.overrides import resolve_budget
     from bench.registry import METHODS, SUITES
-    from bench.runconfig import effective_line, merge_run_args, read_run_config
+    from bench.runconfig import effective_line, expand_sweeps, merge_run_args, read_run_config
     from bench.scheduler import build_grid, run_sweep
 
     merge_run_args(args, read_run_config(args.config) if args.config else {})
@@ -197,8 +199,16 @@ def cmd_run(args) -> int:
     from bench.curves import parse_loggers
 
     loggers = parse_loggers(args.log)
-    grid = build_grid(args.suite, tasks, methods, seeds, args.budget, sets, args.threads, args.device,
-                      args.memory_per_trial, loggers)
+    from bench.overrides import config_hash
+
+    grid, seen = [], set()
+    for combo in expand_sweeps(args.sweeps):  # one grid per variant ([{}]: no sweep)
+        for s in build_grid(args.suite, tasks, methods, seeds, args.budget, {**sets, **combo}, args.threads,
+                            args.device, args.memory_per_trial, loggers):
+            key = (s.task, s.method, s.seed, config_hash(s))  # a method the swept key leaves alone runs once
+            if key not in seen:
+                seen.add(key)
+                grid.append(s)
     if not args.json:
         print(effective_line(args), flush=True)
     if args.dry_run:

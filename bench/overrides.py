@@ -35,6 +35,18 @@ def split_overrides(overrides: dict[str, str], method: str) -> tuple[dict[str, s
     return mine, pol
 
 
+def variant_label(spec: TrialSpec) -> str:
+    """The settings a trial was given beyond its method's defaults (its --set items that apply to it), as
+    the report labels its row: "" or e.g. "actor_lr=1e-5, policy.denoising_steps=10"."""
+    over = dict(spec.overrides)
+    names = {f.name for f in fields(METHODS.get(spec.method).Config)}
+    mine, pol = split_overrides(over, spec.method)
+    items = [f"{k}={v}" for k, v in sorted(mine.items()) if k in names]
+    items += [f"policy.{k}={v}" for k, v in sorted(pol.items())]
+    items += [f"{k}={v}" for k, v in sorted(over.items()) if k.startswith("budget.")]
+    return ", ".join(items)
+
+
 def resolve_budget(suite, name: str, overrides: dict[str, str]) -> Budget:
     """The named budget as the suite scales it, then the `--set budget.FIELD=VALUE` items."""
     over = {k.partition(".")[2]: v for k, v in overrides.items() if k.startswith("budget.")}

@@ -9,7 +9,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from bench.overrides import resolve_trial
+from bench.overrides import resolve_trial, variant_label
 from bench.trial import TrialSpec, next_eval_after
 
 REPO = Path(__file__).resolve().parent.parent
@@ -36,8 +36,8 @@ def trial_plan(spec: TrialSpec) -> dict[str, Any]:
     method_cls, budget = p.method_cls, p.budget
     per_iteration = method_cls.env_steps_per_iteration(p.cfg, p.env_spec)  # the trial's chunk settings
     iterations, points = schedule(budget.env_steps, per_iteration, budget.eval_every)
-    return {"suite": spec.suite, "task": spec.task, "method": spec.method, "seed": spec.seed,
-            "budget": spec.budget, "iterations": iterations,
+    return {"suite": spec.suite, "task": spec.task, "method": spec.method, "variant": variant_label(spec),
+            "seed": spec.seed, "budget": spec.budget, "iterations": iterations,
             "iterations_are_lower_bound": method_cls.needs_group_resets,
             "env_steps_per_iteration": per_iteration, "env_steps": budget.env_steps, "eval_every": budget.eval_every,
             "eval_points": points, "eval_episodes": budget.eval_episodes,
@@ -124,12 +124,14 @@ def plan(grid: list[TrialSpec], results_dir: Path, workers: int) -> dict[str, An
 
 
 def format_plan(out: dict[str, Any]) -> str:
-    lines = [f"{'trial':44s} {'iterations':>10s} {'steps/iter':>10s} {'env steps':>10s} {'evals':>5s} {'est. s':>7s}"]
-    for p in out["trials"]:
-        label = f"{p['suite']}/{p['task']}/{p['method']}/seed{p['seed']}"
+    labels = [f"{p['suite']}/{p['task']}/{p['method']}{f'[{v}]' if (v := p['variant']) else ''}/seed{p['seed']}"
+              for p in out["trials"]]
+    w = max([44, *map(len, labels)])
+    lines = [f"{'trial':{w}s} {'iterations':>10s} {'steps/iter':>10s} {'env steps':>10s} {'evals':>5s} {'est. s':>7s}"]
+    for p, label in zip(out["trials"], labels):
         its = ("≥" if p["iterations_are_lower_bound"] else "") + str(p["iterations"])
         est = "?" if p["estimated_s"] is None else f"{p['estimated_s']:.0f}"
-        lines.append(f"{label:44s} {its:>10s} {p['env_steps_per_iteration']:>10,} {p['env_steps']:>10,} "
+        lines.append(f"{label:{w}s} {its:>10s} {p['env_steps_per_iteration']:>10,} {p['env_steps']:>10,} "
                      f"{p['eval_points']:>5d} {est:>7s}")
     tail = (f"{len(out['trials'])} trials; estimated wall time {out['estimated_wall_s']:,.0f} s "
             f"on {out['workers']} workers")

@@ -22,11 +22,12 @@ COLUMNS = KEY + [
     "return_mean", "return_std", "success_rate", "normalized_score", "eval_episodes", "eval_sampler",
     "eval_env_steps", "eval_s", "pretrain_s", "common_sampler", "common_score", "common_success_rate",
     "common_return_mean", "metrics",
-    "error", "config", "meta", "resume_exact", "schema_version", "finished_at", "attempts",
+    "error", "config", "meta", "resume_exact", "schema_version", "finished_at", "attempts", "variant",
 ]
 
 # columns added within a schema version (timings): a table written before them reads with them empty
-ADDED_COLUMNS = ("pretrain_s", "common_sampler", "common_score", "common_success_rate", "common_return_mean")
+ADDED_COLUMNS = ("pretrain_s", "common_sampler", "common_score", "common_success_rate", "common_return_mean",
+                 "variant")  # variant: the trial's --set items that apply to it ("" for none; bench.overrides)
 
 
 def trial_id(key: dict[str, Any]) -> str:
@@ -41,11 +42,12 @@ def records_to_frame(result: TrialResult, chash: str, finished_at: str) -> pd.Da
     meta = dict(result.meta)
     config = json.dumps(meta.pop("config", {}), sort_keys=True, default=str)
     attempts = int(meta.pop("attempts", 1))
+    variant = str(meta.pop("variant", ""))
     resume_exact = bool(meta.get("resume_exact", True))
     base = {**key, "trial_id": trial_id(key), "status": result.status, "error": result.error,
             "config": config, "meta": json.dumps(meta, sort_keys=True, default=str),
             "resume_exact": resume_exact, "schema_version": RESULTS_SCHEMA_VERSION, "finished_at": finished_at,
-            "attempts": attempts}
+            "attempts": attempts, "variant": variant}
     rows = [{**base, **{k: v for k, v in r.items() if k != "metrics"},
              "metrics": json.dumps(r["metrics"], sort_keys=True)} for r in result.records]
     if not rows:
@@ -91,6 +93,13 @@ def load_many(dirs: list[Path]) -> pd.DataFrame:
         tables.append(df)
     tables = [t for t in tables if len(t)]
     return pd.concat(tables, ignore_index=True) if tables else pd.DataFrame(columns=COLUMNS)
+
+
+def method_labels(df: pd.DataFrame) -> pd.Series:
+    """Each row's method as the report names it: the method, and its variant's settings in brackets
+    (`grpo[actor_lr=1e-5]`) where the trial was given any."""
+    variant = df["variant"].fillna("").astype(str) if "variant" in df else pd.Series("", index=df.index)
+    return df["method"].astype(str).where(variant == "", df["method"].astype(str) + "[" + variant + "]")
 
 
 def completed_ids(df: pd.DataFrame) -> set[str]:

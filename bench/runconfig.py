@@ -1,7 +1,8 @@
 """`bench run --config FILE`: a sweep written down in a TOML file instead of flags. Its keys are the flags'
 names (`suite`, `tasks`, `methods`, `seeds`, `budget`, `results`, `workers`, `scheduler`, `threads`,
-`device`, `log`) and a `[set]` table of overrides (`"grpo.actor_lr" = 1e-5`, `"policy.denoising_steps" =
-10`), the same keys `--set` takes. A flag given on the command line wins over the file; `--set` items
+`device`, `log`), a `[set]` table of overrides (`"grpo.actor_lr" = 1e-5`, `"policy.denoising_steps" =
+10`), the same keys `--set` takes, and a `[sweep]` table of lists (`"grpo.actor_lr" = [1e-5, 3e-5]`), as
+`--sweep` takes. A flag given on the command line wins over the file; `--set` items
 from the command line come after the file's (the later of two equal keys wins).
 
     suite = "metaworld"
@@ -23,7 +24,7 @@ from bench.errors import UserError
 RUN_KEYS: dict[str, tuple[type | tuple[type, ...], Any]] = {
     "suite": (str, None), "tasks": ((str, list), None), "methods": ((str, list), None), "seeds": (int, None),
     "budget": (str, "quick"), "results": (str, "results"), "workers": (int, None), "scheduler": (str, "ray"),
-    "threads": (int, 1), "device": (str, "auto"), "log": (list, []), "set": (dict, {}),
+    "threads": (int, 1), "device": (str, "auto"), "log": (list, []), "set": (dict, {}), "sweep": (dict, {}),
 }
 
 
@@ -46,7 +47,7 @@ def read_run_config(path: str) -> dict[str, Any]:
         if not isinstance(value, kind) or isinstance(value, bool) and kind is int:
             names = " or ".join(t.__name__ for t in (kind if isinstance(kind, tuple) else (kind,)))
             raise UserError(f"--config {path}: {key} must be a {names}, got {value!r}")
-        if key == "set":
+        if key in ("set", "sweep"):  # a sweep's values: a list (or one comma-separated string)
             out[key] = [f"{k}={_text(v)}" for k, v in value.items()]
         elif key == "log":
             out[key] = [str(v) for v in value]
@@ -68,9 +69,9 @@ def merge_run_args(args, config: dict[str, Any]) -> None:
     """Fill `args` (bench run's parsed flags, None where not given) from the file, then the defaults;
     --set and --log items from the command line follow the file's."""
     for key, (_, default) in RUN_KEYS.items():
-        dest = "sets" if key == "set" else key
+        dest = {"set": "sets", "sweep": "sweeps"}.get(key, key)
         given = getattr(args, dest)
-        if key in ("set", "log"):
+        if key in ("set", "log", "sweep"):
             setattr(args, dest, list(config.get(key, [])) + list(given or []))
         elif given is None:
             setattr(args, dest, config.get(key, default))
@@ -83,5 +84,22 @@ def effective_line(args) -> str:
     """The sweep as it will run, one line (printed before it starts)."""
     parts = [f"{k}={getattr(args, k)}" for k in ("suite", "tasks", "methods", "seeds", "budget", "results")
              if getattr(args, k) is not None]
-    parts += [f"set {s}" for s in args.sets]
+    parts += [f"set {s}" for s in args.sets] + [f"sweep {s}" for s in args.sweeps]
     return "config: " + ", ".join(parts)
+
+
+def expand_sweeps(items: list[str]) -> list[dict[str, str]]:
+    """--sweep KEY=a,b,c items -> every combination (the grid), each a {KEY: value} of --set items; [{}]
+    without sweeps. A malformed item is a UserError."""
+    import itertools
+
+    axes = {}
+    for item in items:
+        key, eq, values = item.partition("=")
+        choices = [v.strip() for v in values.split(",") if v.strip()]
+        if not eq or not key.strip() or not choices:
+            raise UserError(f"--sweep {item!r}: write KEY=a,b,c (a --set key and its values)")
+        if key.strip() in axes:
+            raise UserError(f"--sweep {key.strip()} is given twice; put all its values in one --sweep")
+        axes[key.strip()] = list(dict.fromkeys(choices))
+    return [dict(zip(axes, combo)) for combo in itertools.product(*axes.values())]

@@ -144,12 +144,13 @@ class Progress:
         scale = min(max(elapsed * self.workers / spent, 0.25), 4.0) if spent > 0 else 1.0
         return (sum(left) + sum(pending)) * scale / self.workers
 
-    def line(self, label: str, status: str, secs: float) -> str:
+    def line(self, label: str, status: str, secs: float, shown: str | None = None) -> str:
+        """`label`: the trial's key among the estimates; `shown`: its name in the line (its variant's)."""
         self.finished.append(label)
         finished = self.done + self.failed
         self.running = min(self.workers, self.total - finished)
         return (f"[{finished}/{self.total} | {self.done} ok, {self.failed} failed, {self.running} running | "
-                f"ETA {self.eta():,.0f}s] {label} {status} ({secs:.1f}s)")
+                f"ETA {self.eta():,.0f}s] {shown or label} {status} ({secs:.1f}s)")
 
 
 def run_sweep(grid: list[TrialSpec], results_dir: Path, scheduler: str = "ray", workers: int | None = None,
@@ -208,7 +209,9 @@ def run_sweep(grid: list[TrialSpec], results_dir: Path, scheduler: str = "ray", 
                 status += f", resumed from its checkpoint at env step {result.resumed_at}"
             if result.meta.get("attempts", 1) > 1:
                 status += f", attempt {result.meta['attempts']}"
-            log(prog.line(result.spec.label, status, secs))
+            variant = result.meta.get("variant", "")
+            shown = result.spec.label.replace(f"/{result.spec.method}/", f"/{result.spec.method}[{variant}]/")
+            log(prog.line(result.spec.label, status, secs, shown if variant else None))
 
         if scheduler not in ("serial", "ray"):
             raise UserError(f"unknown scheduler {scheduler!r}; accepted: ray, serial")
@@ -246,6 +249,7 @@ def start_to_final(table, ids: set[str]) -> list[str]:
     df = table[table["trial_id"].isin(ids) & (table["status"] == "ok")].sort_values(["trial_id", "eval_index"])
     if not len(df):
         return []
+    df = df.assign(method=res.method_labels(df))
     ends = df.groupby("trial_id").agg(suite=("suite", "first"), task=("task", "first"), method=("method", "first"),
                                       seed=("seed", "first"), start=("normalized_score", "first"),
                                       final=("normalized_score", "last"))

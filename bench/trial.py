@@ -24,7 +24,7 @@ from bench.export import EvalParts, act_with, policy_blob, save_blob
 from bench.memory import memory_limit
 from bench.method import COMMON_SAMPLERS, EVAL_SAMPLER, TrialContext
 from bench.numerics import cpu_model, fingerprint
-from bench.overrides import config_hash, resolve_trial  # noqa: F401 (config_hash: re-exported)
+from bench.overrides import config_hash, resolve_trial, variant_label  # noqa: F401 (config_hash: re-exported)
 from bench.pretrain import build_policy, pretrain
 from bench.progress import Ticker
 from bench.results import trial_id
@@ -54,6 +54,7 @@ def run_trial(spec: TrialSpec, git_rev: str = "") -> TrialResult:
     meta = {"versions": versions(), "git_rev": git_rev, "numerics": fingerprint(),
             "hardware": f"{platform.machine()} {cpu_model() or 'CPU'} {spec.threads} thread(s)"}
     try:
+        meta["variant"] = variant_label(spec)
         meta["device"] = resolve_device(spec.device)
         with memory_limit(spec.memory_mb):
             records, more, resumed, curve = _run(spec, t0)

@@ -61,7 +61,7 @@ def test_writes_every_output(toy):
             path = out / "figures" / f"synth_synthetic_{fig}.{ext}"
             assert path.stat().st_size > 1000, path
     assert (out / "figures" / "synth_synthetic_aggregates.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    assert set(toy["paths"]) == {"markdown", "html", "csv", "json", "figures"}
+    assert set(toy["paths"]) == {"markdown", "html", "csv", "json", "figures", "diagnostics"}
 
 
 def test_byte_identical_apart_from_the_timestamp_line(toy):
