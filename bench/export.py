@@ -103,7 +103,10 @@ def content_hash(blob: Any) -> str:
 
 
 def save_blob(out_dir: Path, stem: str, blob: dict[str, Any]) -> str:
-    """Write `blob` as <out_dir>/<stem>-<hash12>.pt, hash12 its content hash (atomic) -> file name."""
+    """Write `blob` as <out_dir>/<stem>-<hash12>.pt, hash12 its content hash (atomic), and the same as a
+    model-hub folder <stem>-<hash12>/ (bench.hub) -> the file's name."""
+    from bench.hub import save_folder
+
     buf = io.BytesIO()
     torch.save(blob, buf)
     data = buf.getvalue()
@@ -114,21 +117,30 @@ def save_blob(out_dir: Path, stem: str, blob: dict[str, Any]) -> str:
         tmp = out_dir / f".{name}.{os.getpid()}.tmp"
         tmp.write_bytes(data)
         os.replace(tmp, path)
+    save_folder(out_dir, name.removesuffix(".pt"), blob)
     return name
 
 
 def read_blob(path: Path) -> dict[str, Any]:
-    """The file's contents; anything but an intact exported policy is a UserError (one line)."""
+    """The contents of an exported `.pt` file or model-hub folder; anything but an intact exported policy is
+    a UserError (one line)."""
     try:
-        blob = torch.load(Path(path), weights_only=True, map_location="cpu")
+        if Path(path).is_dir():
+            from bench.hub import read_folder
+
+            blob = read_folder(Path(path))
+        else:
+            blob = torch.load(Path(path), weights_only=True, map_location="cpu")
     except FileNotFoundError:
         raise UserError(f"no policy file {path}") from None
+    except UserError:
+        raise
     except Exception as exc:
         raise UserError(f"{path} is not a readable exported policy ({type(exc).__name__}: it is truncated, "
                         "tampered with or holds more than tensors and plain data); nothing was loaded") from None
     if not isinstance(blob, dict) or blob.get("format") != FORMAT:
         raise UserError(f"{path} is not an exported policy of format {FORMAT}")
-    stem_hash = Path(path).stem.rpartition("-")[2]
+    stem_hash = (Path(path).name if Path(path).is_dir() else Path(path).stem).rpartition("-")[2]
     if len(stem_hash) == 12 and content_hash(blob)[:12] != stem_hash:
         raise UserError(f"{path} does not match the content hash in its name: it was modified after export")
     return blob

@@ -7,6 +7,7 @@ from __future__ import annotations
 import json
 import os
 import pickle
+import shutil
 import subprocess
 import sys
 import warnings
@@ -118,6 +119,46 @@ def test_a_damaged_or_tampered_policy_is_one_line_and_exit_2_and_never_unpickled
         err = capfd.readouterr().err.strip().splitlines()
         assert len(err) == 1 and needle in err[0], err
     assert not marker.exists(), "loading a policy must never run code from the file"
+
+
+@pytest.mark.parametrize("method", ["dppo", "dsrl", "reinflow", "gaussian_ppo"])  # frozen net, steer, flow, Gaussian
+def test_the_model_hub_folder_is_the_same_policy_read_without_pickle(sweep, method, monkeypatch, capfd):
+    row = _final_rows(sweep).set_index("method").loc[method]
+    file = sweep / json.loads(row.meta)["policy_file"]
+    folder = file.with_suffix("")
+    assert {p.name for p in folder.iterdir()} == {"config.json", "model.safetensors", "README.md"}
+    assert f"{row.normalized_score:.2f}" in (folder / "README.md").read_text()  # the card's final score
+    a = load_policy(file)
+
+    def no_unpickling(*args, **kwargs):
+        raise AssertionError("the folder must load without pickle")
+
+    monkeypatch.setattr(torch, "load", no_unpickling)
+    monkeypatch.setattr(pickle, "loads", no_unpickling)
+    b = load_policy(folder)
+    monkeypatch.undo()
+    obs = np.random.default_rng(0).normal(size=(3, a.env_spec.obs_dim))
+    a.seed(1), b.seed(1)
+    for _ in range(2 * a.env_spec.act_steps):
+        assert np.array_equal(a.act(obs), b.act(obs))
+    assert main(["eval", "--policy", str(folder), "--json"]) == 0
+    assert json.loads(capfd.readouterr().out)["reproduces_trial"]
+
+
+def test_an_edited_model_hub_folder_is_one_line_and_exit_2(sweep, tmp_path, capfd):
+    good = (sweep / json.loads(_final_rows(sweep).iloc[0].meta)["policy_file"]).with_suffix("")
+    edited = tmp_path / good.name
+    shutil.copytree(good, edited)
+    config = json.loads((edited / "config.json").read_text())
+    config["provenance"]["seed"] = 99
+    (edited / "config.json").write_text(json.dumps(config))
+    broken = tmp_path / "broken"
+    shutil.copytree(good, broken)
+    (broken / "model.safetensors").write_bytes(b"not safetensors")
+    for path, needle in ((edited, "does not match the content hash"), (broken, "not a readable exported policy")):
+        assert main(["eval", "--policy", str(path)]) == 2
+        err = capfd.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and needle in err[0], err
 
 
 def test_metaworld_official_and_bench_protocols_agree(tmp_path, capfd):
