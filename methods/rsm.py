@@ -77,13 +77,13 @@ class RSM(OffPolicyMethod):
     policy_family = "diffusion"
     eval_sampler = "ddpm"
     transient = (*OffPolicyMethod.transient, "sampler")
-    # From the pretrained checkpoint: the warm-up collects with it for as long as SAC's and DSRL's, and
-    # alpha starts where the exploration std is the 0.1 that every diffusion fine-tuning rollout floors at.
+    # The warm-up lasts as long as SAC's and DSRL's (uniform random chunks, as the reference's), and alpha
+    # starts where the exploration std is the 0.1 that every diffusion fine-tuning rollout floors at.
     presets = {
         "manipulation": {"learning_starts": 6_004, "alpha_init": 1.0, "weight_scale": 1.0, "particles": 4, "utd": 0.05},
         "locomotion": {"learning_starts": 8_004, "alpha_init": 1.0, "weight_scale": 1.0, "particles": 4, "utd": 0.05},
         "toy": {"learning_starts": 32, "alpha_init": 1.0, "weight_scale": 50.0, "n_envs": 4, "utd": 0.01,
-                "particles": 4, "candidates": 16},
+                "particles": 4},
     }
     config_ranges = {"utd": (1e-4, 100.0), "particles": (1, 1024), "candidates": (1, 4096), "weight_scale": (1e-6, 1e6),
                      "alpha_init": (1e-6, 1e3), "delay_update": (1, 10_000), "alpha_every": (1, 10**9)}

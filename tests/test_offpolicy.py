@@ -143,3 +143,51 @@ def test_an_out_of_range_or_unknown_setting_is_one_line_and_exit_2(setting, tmp_
     err = capfd.readouterr().err.strip().splitlines()
     assert rc == 2 and len(err) == 1 and setting.split(".")[1].split("=")[0] in err[0], err
     assert not (tmp_path / "r").exists()
+
+
+@pytest.mark.slow
+def test_rsm_loss_with_the_true_q_moves_the_toy_policy_toward_the_better_mode():
+    """RSM's policy step alone, its critics replaced by the toy bandit's true Q (0.2 r, the reward scale):
+    at the reference's 64 candidates and a temperature sharp for this Q's scale, the shared checkpoint's
+    success rises (0.23 -> about 0.5 in 200 steps, seed 0). Checks the loss, apart from critic learning."""
+    import numpy as np
+
+    from bench.offpolicy import descend
+    from suites.toy import bandit_reward
+
+    m, ctx = build_method(TrialSpec("toy", "bandit", "rsm", 0, "quick",
+                                    (("rsm.candidates", "64"), ("rsm.weight_scale", "50"))))
+    norm = ctx.normalizer
+
+    def raw_obs(obs):
+        return ((obs + 1) / 2 * (norm.obs_high - norm.obs_low) + norm.obs_low).double().numpy()
+
+    def reward(obs, chunk):  # the first executed action
+        return bandit_reward(raw_obs(obs), np.clip(norm.unact(chunk[:, 0]).double().numpy(), -1, 1))
+
+    class TrueQ(torch.nn.Module):
+        def forward(self, obs, act):
+            q = torch.as_tensor(0.2 * reward(obs, act.view(len(act), -1, norm.act_low.numel())), dtype=torch.float32)
+            return torch.stack([q, q])
+
+    m.critic = TrueQ()
+    rng, gen = np.random.default_rng(0), torch.Generator().manual_seed(0)
+
+    def states(n):
+        return norm.obs(torch.as_tensor(rng.uniform(-1, 1, size=(n, 2)), dtype=torch.float32))
+
+    @torch.no_grad()
+    def success():
+        obs = states(512)
+        chunk = m.actor.sample(obs, m.sampler, train=False, generator=gen, record_logprob=False).actions
+        return float((reward(obs, chunk) > 0.6).mean())
+
+    before, alpha = success(), m.temperature.alpha.detach()
+    for _ in range(200):
+        obs = states(256)
+        with torch.no_grad():
+            chunk = m.best_of(obs, None)
+        descend(m.reweighted_loss(obs, chunk, alpha), m.actor_opt)
+    after = success()
+    assert after > before + 0.15, (before, after)
+    ctx.env.close()
