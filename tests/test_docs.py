@@ -125,8 +125,12 @@ def test_python_snippets_are_excerpts_of_the_tested_example_or_use_the_public_ap
                 assert all(a.name in bench.__all__ for a in node.names)
 
 
-def test_toml_snippets_are_entries_of_the_example_packages():
+def test_toml_snippets_are_entries_of_the_example_packages_or_valid_run_configs(tmp_path):
+    """A TOML block is either a plug-in's entry points (found in an example package) or a `bench run
+    --config` file that the reader accepts."""
     import tomllib
+
+    from bench.runconfig import read_run_config
 
     packages = [tomllib.loads((ROOT / f"docs/{d}/pyproject.toml").read_text())
                 for d in ("example-plugin", "example-suite-plugin")]
@@ -134,6 +138,10 @@ def test_toml_snippets_are_entries_of_the_example_packages():
     assert blocks
     for block in blocks:
         snippet = tomllib.loads(block)
+        if "project" not in snippet:
+            (tmp_path / "run.toml").write_text(block)
+            assert read_run_config(str(tmp_path / "run.toml"))
+            continue
         for group, entries in snippet["project"]["entry-points"].items():
             assert any(pkg["project"]["entry-points"].get(group, {}).items() >= entries.items() for pkg in packages)
 
