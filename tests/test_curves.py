@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import importlib.util
 import json
+from pathlib import Path
 
 import pandas as pd
 import pytest
@@ -118,37 +119,51 @@ def test_report_writes_a_diagnostics_page_per_suite_and_method(tmp_path, capfd):
     assert "data:image/png;base64," in (out / "diagnostics.html").read_text()
 
 
-def test_wandb_logger_calls_follow_the_wandb_api_offline(tmp_path, monkeypatch):
-    """W&B is not installable here (the registry's `wandb` is an unrelated package): a recording stand-in
-    checks what the logger sends: one offline run per trial named by its trial id, the effective config,
-    every curve row and evaluation at its env step, and finish()."""
-    import importlib.machinery
-    import sys
-    import types
+def wandb_records(path: Path):
+    """The protobuf records of a W&B offline run file (`run-<id>.wandb`): a LevelDB-style log of 32 KiB blocks
+    after a 7-byte file header, each record FULL or split FIRST / MIDDLE / LAST behind a 7-byte header
+    (crc32c, length, type)."""
+    import struct
 
-    calls = []
+    from wandb.proto import wandb_internal_pb2 as pb
 
-    class Run:
-        def log(self, data, step):
-            calls.append(("log", dict(data), step))
+    data, block, pos, buf = path.read_bytes(), 32768, 7, b""
+    assert data[:4] == b":W&B"
+    while pos + 7 <= len(data):
+        left = block - pos % block
+        _, length, kind = struct.unpack("<IHB", data[pos:pos + 7]) if left >= 7 else (0, 0, 0)
+        if kind == 0:  # a block's padding
+            pos += left
+            continue
+        chunk, pos = data[pos + 7:pos + 7 + length], pos + 7 + length
+        buf = chunk if kind in (1, 2) else buf + chunk
+        if kind in (1, 4):
+            record = pb.Record()
+            record.ParseFromString(buf)
+            yield record
 
-        def finish(self):
-            calls.append(("finish",))
 
-    fake = types.ModuleType("wandb")
-    fake.__spec__ = importlib.machinery.ModuleSpec("wandb", None)
-    fake.init = lambda **kw: calls.append(("init", kw)) or Run()
-    monkeypatch.setitem(sys.modules, "wandb", fake)
-    monkeypatch.delenv("WANDB_MODE", raising=False)
+def test_wandb_logs_the_config_every_curve_row_and_every_evaluation_offline(tmp_path, monkeypatch):
+    """The real W&B client, offline: one run per trial named by its trial id, the effective config, every
+    curve row at its env step and every evaluation (the pretrained one at env step 0), read back from the
+    run's own file."""
+    monkeypatch.setenv("WANDB_MODE", "offline")
+    monkeypatch.setenv("WANDB_SILENT", "true")
     results = tmp_path / "r"
     assert main(SWEEP[:6] + ["dppo"] + SWEEP[7:] + ["--results", str(results), "--log", "wandb"]) == 0
     (tid,) = set(res.load(results)["trial_id"])
-    inits = [c[1] for c in calls if c[0] == "init"]
-    assert len(inits) == 1 and inits[0]["mode"] == "offline" and inits[0]["id"] == inits[0]["name"] == run_name(tid)
-    assert inits[0]["config"]["config_hash"] == tid.split("/")[-1] and inits[0]["resume"] == "allow"
-    curve = load_curves(results)
-    train = [c for c in calls if c[0] == "log" and any(k.startswith("train/") for k in c[1])]
-    assert [c[2] for c in train] == list(curve["env_steps"])
-    evals = [c for c in calls if c[0] == "log" and "eval/normalized_score" in c[1]]
-    assert [c[2] for c in evals] == sorted(res.load(results)["env_steps"]) and evals[0][2] == 0
-    assert calls[-1] == ("finish",)
+    (run_file,) = (results / "logs").rglob("offline-run-*/run-*.wandb")
+    records = list(wandb_records(run_file))
+    (run,) = [r.run for r in records if r.WhichOneof("record_type") == "run"]
+    assert run.display_name == run.run_id == run_name(tid)
+    config = {u.key: json.loads(u.value_json) for u in run.config.update}
+    assert config["config_hash"] == tid.split("/")[-1]
+    rows = [{i.key or "/".join(i.nested_key): json.loads(i.value_json) for i in r.history.item}
+            for r in records if r.WhichOneof("record_type") == "history"]
+    curve, table = load_curves(results), res.load(results)
+    assert [r["_step"] for r in rows if any(k.startswith("train/") for k in r)] == list(curve["env_steps"])
+    evals = [r for r in rows if "eval/normalized_score" in r]
+    assert [r["_step"] for r in evals] == sorted(table["env_steps"]) and evals[0]["_step"] == 0
+    assert [r["eval/normalized_score"] for r in evals] == \
+        list(table.sort_values("eval_index")["normalized_score"])
+    assert any(r.WhichOneof("record_type") == "exit" for r in records)  # finish() ended the run
