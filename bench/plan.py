@@ -47,11 +47,12 @@ def trial_plan(spec: TrialSpec) -> dict[str, Any]:
 
 @dataclass
 class MeasuredCosts:
-    """From finished trials: (suite, method) -> median env steps per wall second of a trial without
-    the pretraining it built (training and evaluations included); (suite, family) -> median seconds
-    to build a shared pretrained policy."""
+    """From finished trials: (suite, method, budget) and (suite, method) -> median env steps per wall
+    second of a trial without the pretraining it built (training and evaluations included; the budget's
+    own where measured, since evaluation and start-up weigh more in a small budget); (suite, family) ->
+    median seconds to build a shared pretrained policy."""
 
-    speeds: dict[tuple[str, str], float] = field(default_factory=dict)
+    speeds: dict[tuple[str, ...], float] = field(default_factory=dict)
     pretrain_s: dict[tuple[str, str], float] = field(default_factory=dict)
 
 
@@ -65,16 +66,17 @@ def measured_costs(dirs: list[Path]) -> MeasuredCosts:
     builds: dict[tuple[str, str], list[float]] = {}
     for d in dirs:
         try:  # any schema version: only these columns are read
-            df = res.load(Path(d))[["suite", "method", "trial_id", "status", "eval_index", "env_steps", "wall_s",
-                                    "pretrain_s"]]
+            df = res.load(Path(d))[["suite", "method", "budget", "trial_id", "status", "eval_index", "env_steps",
+                                    "wall_s", "pretrain_s"]]
         except Exception:  # missing or unreadable: no costs from it
             continue
         ok = df[df["status"] == "ok"]
         last = ok.sort_values("eval_index").groupby("trial_id").tail(1)
         for r in last.itertuples():
             built = float(r.pretrain_s) if r.pretrain_s == r.pretrain_s else 0.0  # NaN: not recorded
-            if r.wall_s - built > 0:
-                rates.setdefault((r.suite, r.method), []).append(float(r.env_steps) / (r.wall_s - built))
+            if r.wall_s - built > 0:  # by budget too: a smaller budget's fixed costs weigh more per env step
+                for key in ((r.suite, r.method), (r.suite, r.method, r.budget)):
+                    rates.setdefault(key, []).append(float(r.env_steps) / (r.wall_s - built))
             if built > 0 and r.method in METHODS.names():
                 builds.setdefault((r.suite, METHODS.get(r.method).policy_family), []).append(built)
     return MeasuredCosts({k: float(np.median(v)) for k, v in rates.items()},
@@ -111,7 +113,7 @@ def plan(grid: list[TrialSpec], results_dir: Path, workers: int) -> dict[str, An
     trials, total, unknown = [], 0.0, 0
     for spec in grid:
         p = trial_plan(spec)
-        rate = costs.speeds.get((spec.suite, spec.method))
+        rate = costs.speeds.get((spec.suite, spec.method, spec.budget), costs.speeds.get((spec.suite, spec.method)))
         p["estimated_s"] = None if rate is None else round(p["env_steps"] / rate, 1)
         total += p["estimated_s"] or 0.0
         unknown += rate is None

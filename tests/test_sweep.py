@@ -6,6 +6,7 @@ from __future__ import annotations
 import base64
 import contextlib
 import io
+import json
 import re
 
 import pandas as pd
@@ -219,3 +220,20 @@ def test_ray_matches_serial(serial, tmp_path):
     # a Ray worker lost under load is retried: the attempts column may then differ, nothing else
     assert_same_table(ray_df, df[df["task"] == "bandit"], drop=VOLATILE_COLUMNS)
     assert not ray.is_initialized()
+
+
+def test_the_dry_run_estimate_of_a_smoke_trial_is_within_2x_of_its_time(tmp_path, capfd):
+    """After one smoke sweep, the plan of the next seed estimates its trials from that budget's measured speed
+    (a smoke trial is mostly start-up and evaluation, which a quick trial's speed would leave out)."""
+    results = tmp_path / "r"
+    base = ["run", "--suite", "toy", "--tasks", "bandit", "--methods", "dppo", "--budget", "smoke", "--scheduler",
+            "serial", "--results", str(results)]
+    assert main(base + ["--seeds", "1"]) == 0
+    capfd.readouterr()
+    assert main(base + ["--seeds", "2", "--dry-run", "--json"]) == 0
+    est = {t["seed"]: t["estimated_s"] for t in json.loads(capfd.readouterr().out)["trials"]}
+    assert main(base + ["--seeds", "2"]) == 0
+    df = read(results)
+    took = df[(df.seed == 1)].sort_values("eval_index")["wall_s"].iloc[-1] - \
+        df[(df.seed == 1)]["pretrain_s"].fillna(0).iloc[0]
+    assert took / 2 <= est[1] <= took * 2, (est[1], took)
