@@ -169,7 +169,7 @@ def cmd_list(args) -> None:
 
 
 def cmd_run(args) -> int:
-    from bench.config import get_budget, parse_sets
+    from bench.config import BUDGET_MAX, get_budget, parse_sets
     from bench.overrides import resolve_budget
     from bench.registry import METHODS, SUITES
     from bench.runconfig import effective_line, expand_sweeps, merge_run_args, read_run_config
@@ -183,6 +183,8 @@ def cmd_run(args) -> int:
     methods = METHODS.parse_list(args.methods)
     tasks = suite.resolve_tasks(args.tasks)
     seeds = _positive_int(args.seeds, "--seeds") if args.seeds is not None else budget.seeds
+    if seeds > BUDGET_MAX["seeds"]:
+        raise UserError(f"--seeds {seeds}: at most {BUDGET_MAX['seeds']:,}")
     if args.json and not args.dry_run:
         raise UserError("--json goes with --dry-run (the plan as JSON); a sweep's results are in --results")
     if args.workers is not None and args.workers < 1:
@@ -250,6 +252,8 @@ def cmd_report(args) -> None:
         if not Path(d).is_dir():
             raise UserError(f"results directory {d!r} does not exist; run `bench run` first or pass --results")
     reps = _positive_int(args.reps, "--reps")
+    if reps > 1_000_000:  # each interval holds reps resampled statistics in memory
+        raise UserError(f"--reps {reps}: at most 1,000,000 (the default 2,000 gives two-digit intervals)")
     try:
         seed = int(args.seed)
     except ValueError:
@@ -392,6 +396,10 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("bench: interrupted; finished trials are saved, rerun the same command to resume", file=sys.stderr)
         return 130
+    except BrokenPipeError:  # the reader went away (`bench list --json | head`): stop quietly, as standard tools do
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())  # the interpreter's final flush would raise again
+        return 141
 
 
 if __name__ == "__main__":

@@ -58,9 +58,14 @@ def customize_budget(budget: Budget, overrides: dict[str, str]) -> Budget:
         raise UserError("--set budget.rollout: set the rollout fields themselves, e.g. --set n_envs=16")
     out = apply_overrides(budget, overrides, prefix="budget.")
     for f in ("env_steps", "eval_every", "eval_episodes", "demo_episodes", "pretrain_steps", "seeds"):
-        if getattr(out, f) < 1:
-            raise UserError(f"--set budget.{f}={getattr(out, f)}: must be a positive integer")
+        if not 1 <= getattr(out, f) <= BUDGET_MAX[f]:
+            raise UserError(f"--set budget.{f}={getattr(out, f)}: must be an integer in [1, {BUDGET_MAX[f]:,}]")
     return out
+
+
+# the largest values a budget's fields (and --seeds) take: past them a plan or a run would not end
+BUDGET_MAX = {"env_steps": 10**10, "eval_every": 10**10, "eval_episodes": 100_000, "demo_episodes": 1_000_000,
+              "pretrain_steps": 10**8, "seeds": 1_000}
 
 
 # ---------------------------------------------------------------------------------------------

@@ -13,6 +13,7 @@ import torch
 from bench.config import Budget, apply_overrides, customize_budget, get_budget, stable_hash
 from bench.errors import UserError
 from bench.pretrain import PolicySettings
+from bench.ranges import check_ranges
 from bench.registry import METHODS, SUITES
 from bench.seeding import derive_seed
 from bench.spec import TrialSpec
@@ -149,16 +150,14 @@ def validate_spec(spec: TrialSpec) -> None:
     m_over, p_over = split_overrides(dict(spec.overrides), spec.method)
     method_cls = METHODS.get(spec.method)
     cfg = resolve_config(method_cls, suite, resolve_budget(suite, spec.budget, dict(spec.overrides)), m_over)
-    for name, (low, high) in method_cls.config_ranges.items():
-        value = getattr(cfg, name)
-        if not low <= value <= high:
-            raise UserError(f"{spec.method}: {name}={value} is outside its range [{low:g}, {high:g}]; "
-                            f"set it with --set {spec.method}.{name}=<value in range>")
+    check_ranges(spec.method, cfg, method_cls.config_ranges)
     for name, allowed in method_cls.config_choices.items():
         if getattr(cfg, name) not in allowed:
             raise UserError(f"{spec.method}: {name}={getattr(cfg, name)!r} is not one of {', '.join(allowed)}; "
                             f"set it with --set {spec.method}.{name}=<one of them>")
     settings = policy_settings(suite, spec.task, p_over)
+    for part in fields(settings):  # the families', the pretraining's and the chunk's settings
+        check_ranges("policy", getattr(settings, part.name), {})
     on_cpu = spec.device == "cpu" or (spec.device == "auto" and not torch.cuda.is_available())
     if settings.diffusion.precision == "bf16" and method_cls.policy_family == "diffusion" and on_cpu:
         from bench.numerics import bf16_native

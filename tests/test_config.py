@@ -335,3 +335,45 @@ def test_a_budget_sets_only_the_rollout_fields_a_plugins_config_declares():
     budget = Budget("fake", 10, 5, 1, 1, 1, 1, {"n_envs": 4, "n_steps": 3, "batch_size": 64, "update_epochs": 2})
     assert set(Method.rollout_fields) >= {"batch_size", "update_epochs"}
     assert resolve_config(Plain, FakeSuite(), budget, {}) == PlainCfg(n_envs=4, n_steps=3)
+
+
+@pytest.mark.parametrize("setting, needle", [
+    ("dppo.gamma=2", "gamma=2.0 is outside its range (0, 1]"), ("actor_lr=nan", "actor_lr=nan is not a finite"),
+    ("actor_lr=inf", "not a finite"), ("actor_lr=-1", "actor_lr=-1.0 is outside"), ("actor_lr=1e308", "outside"),
+    ("critic_dims=-5,0", "every width must be a positive integer"), ("n_envs=-1", "n_envs=-1 is outside"),
+    ("batch_size=0", "batch_size=0 is outside"), ("policy.denoising_steps=-3", "policy: denoising_steps=-3"),
+    ("budget.env_steps=99999999999999999999", "budget.env_steps"), ("dppo.clip=-0.1", "clip=-0.1 is outside"),
+])
+def test_an_out_of_range_value_is_refused_before_any_work(setting, needle, tmp_path, capfd):
+    """Ranges by convention (bench.ranges) and the budget's bounds: one line, exit 2, nothing created, at
+    once, also with --dry-run (which once printed -16 steps per iteration, or never ended)."""
+    from bench.cli import main
+
+    for extra in ([], ["--dry-run"]):
+        rc = main(["run", "--suite", "toy", "--methods", "dppo", "--budget", "smoke", "--set", setting,
+                   "--results", str(tmp_path / "r"), *extra])
+        err = capfd.readouterr().err.strip().splitlines()
+        assert rc == 2 and len(err) == 1 and needle in err[0], err
+        assert not (tmp_path / "r").exists()
+
+
+def test_seeds_and_reps_have_upper_bounds(tmp_path, capfd):
+    from bench.cli import main
+
+    assert main(["run", "--suite", "toy", "--methods", "dppo", "--seeds", "1000000000", "--dry-run"]) == 2
+    assert "at most 1,000" in capfd.readouterr().err
+    (tmp_path / "r").mkdir()
+    assert main(["report", "--results", str(tmp_path / "r"), "--reps", "99999999999"]) == 2
+    assert "at most 1,000,000" in capfd.readouterr().err
+
+
+def test_every_method_default_and_preset_is_inside_its_ranges():
+    from bench.overrides import resolve_budget, resolve_config
+    from bench.ranges import check_ranges
+    from bench.registry import METHODS, SUITES
+
+    for suite_name in SUITES.names():
+        suite = SUITES.get(suite_name)()
+        for m in METHODS.names():
+            cls = METHODS.get(m)
+            check_ranges(m, resolve_config(cls, suite, resolve_budget(suite, "quick", {}), {}), cls.config_ranges)
