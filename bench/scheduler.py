@@ -144,13 +144,13 @@ class Progress:
         scale = min(max(elapsed * self.workers / spent, 0.25), 4.0) if spent > 0 else 1.0
         return (sum(left) + sum(pending)) * scale / self.workers
 
-    def line(self, label: str, status: str, secs: float, shown: str | None = None) -> str:
-        """`label`: the trial's key among the estimates; `shown`: its name in the line (its variant's)."""
+    def line(self, label: str, status: str, secs: float) -> str:
+        """`label`: the trial's name, its variant's settings in brackets (its key among the estimates)."""
         self.finished.append(label)
         finished = self.done + self.failed
         self.running = min(self.workers, self.total - finished)
         return (f"[{finished}/{self.total} | {self.done} ok, {self.failed} failed, {self.running} running | "
-                f"ETA {self.eta():,.0f}s] {shown or label} {status} ({secs:.1f}s)")
+                f"ETA {self.eta():,.0f}s] {label} {status} ({secs:.1f}s)")
 
 
 def run_sweep(grid: list[TrialSpec], results_dir: Path, scheduler: str = "ray", workers: int | None = None,
@@ -209,9 +209,9 @@ def run_sweep(grid: list[TrialSpec], results_dir: Path, scheduler: str = "ray", 
                 status += f", resumed from its checkpoint at env step {result.resumed_at}"
             if result.meta.get("attempts", 1) > 1:
                 status += f", attempt {result.meta['attempts']}"
-            variant = result.meta.get("variant", "")
-            shown = result.spec.label.replace(f"/{result.spec.method}/", f"/{result.spec.method}[{variant}]/")
-            log(prog.line(result.spec.label, status, secs, shown if variant else None))
+            variant, spec = result.meta.get("variant", ""), result.spec
+            label = spec.label.replace(f"/{spec.method}/", f"/{spec.method}[{variant}]/") if variant else spec.label
+            log(prog.line(label, status, secs))
 
         if scheduler not in ("serial", "ray"):
             raise UserError(f"unknown scheduler {scheduler!r}; accepted: ray, serial")
@@ -266,7 +266,8 @@ def _progress(todo: list[TrialSpec], results_dir: Path, workers: int) -> Progres
 
     try:
         p = plan(todo, results_dir, workers)
-        estimates = {f"{t['suite']}/{t['task']}/{t['method']}/seed{t['seed']}": t["estimated_s"] for t in p["trials"]}
+        estimates = {f"{t['suite']}/{t['task']}/{t['method']}{f'[{v}]' if (v := t['variant']) else ''}/seed{t['seed']}":
+                     t["estimated_s"] for t in p["trials"]}
         builds = [(Path(b["path"]), b["estimated_s"]) for b in p["pretraining"]]
     except Exception:  # an estimate must never stop a sweep
         estimates, builds = {}, []
