@@ -3,7 +3,7 @@
 Rules (written into the report):
 - A trial's score is the normalized score of its *final* evaluation (the last eval_index), never best-so-far.
 - Trials are compared within a (suite, budget) group. A trial given settings (`--set`, `--sweep`) is a variant,
-  its own row, named by the method and those settings (`grpo[actor_lr=1e-5]`). If the same (suite, budget, task,
+  its own row, named by the method and those settings (`grpo[actor_lr=1e-05]`). If the same (suite, budget, task,
   method, variant, seed) appears under several config hashes (the code's defaults changed between them), the
   last finished trial is used and the others are listed as superseded.
 - A method's score matrix needs the same runs on every task: it uses the seeds that finished on *every* task of

@@ -42,10 +42,20 @@ def variant_label(spec: TrialSpec) -> str:
     over = dict(spec.overrides)
     names = {f.name for f in fields(METHODS.get(spec.method).Config)}
     mine, pol = split_overrides(over, spec.method)
-    items = [f"{k}={v}" for k, v in sorted(mine.items()) if k in names]
-    items += [f"policy.{k}={v}" for k, v in sorted(pol.items())]
-    items += [f"{k}={v}" for k, v in sorted(over.items()) if k.startswith("budget.")]
+    items = [f"{k}={_canonical(v)}" for k, v in sorted(mine.items()) if k in names]
+    items += [f"policy.{k}={_canonical(v)}" for k, v in sorted(pol.items())]
+    items += [f"{k}={_canonical(v)}" for k, v in sorted(over.items()) if k.startswith("budget.")]
     return ", ".join(items)
+
+
+def _canonical(text: str) -> str:
+    """A value as one spelling, so that 3e-5 and 3e-05 (a flag, a config file) name one variant."""
+    for kind in (int, float):
+        try:
+            return repr(kind(text))
+        except ValueError:
+            pass
+    return text
 
 
 def resolve_budget(suite, name: str, overrides: dict[str, str]) -> Budget:

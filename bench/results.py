@@ -97,7 +97,7 @@ def load_many(dirs: list[Path]) -> pd.DataFrame:
 
 def method_labels(df: pd.DataFrame) -> pd.Series:
     """Each row's method as the report names it: the method, and its variant's settings in brackets
-    (`grpo[actor_lr=1e-5]`) where the trial was given any."""
+    (`grpo[actor_lr=1e-05]`) where the trial was given any."""
     variant = df["variant"].fillna("").astype(str) if "variant" in df else pd.Series("", index=df.index)
     return df["method"].astype(str).where(variant == "", df["method"].astype(str) + "[" + variant + "]")
 

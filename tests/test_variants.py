@@ -19,7 +19,7 @@ def test_a_sweep_expands_variants_and_leaves_other_methods_alone(tmp_path, capfd
     out, err = capfd.readouterr()
     assert rc == 0, err
     got = sorted((t["method"], t["variant"]) for t in json.loads(out)["trials"])
-    assert got == sorted([("dppo", f"actor_lr={lr}, policy.denoising_steps={k}") for lr in ("1e-4", "3e-5")
+    assert got == sorted([("dppo", f"actor_lr={lr}, policy.denoising_steps={k}") for lr in ("0.0001", "3e-05")
                           for k in (4, 8)] + [("grpo", f"policy.denoising_steps={k}") for k in (4, 8)])
     assert not (tmp_path / "r").exists()
 
@@ -38,10 +38,10 @@ def test_a_rerun_with_other_settings_is_a_variant_beside_the_first(tmp_path, cap
     assert main(["run", *SMOKE, "--methods", "dppo", "--results", str(results)]) == 0
     assert main(["run", *SMOKE, "--methods", "dppo", "--set", "dppo.actor_lr=3e-5", "--results", str(results)]) == 0
     lines = capfd.readouterr().out
-    assert "toy/bandit/dppo[actor_lr=3e-5]/seed0 ok" in lines
+    assert "toy/bandit/dppo[actor_lr=3e-05]/seed0 ok" in lines
     assert main(["run", *SMOKE, "--methods", "dppo", "--set", "dppo.actor_lr=3e-5", "--results", str(results)]) == 0
     assert "0 to run" in capfd.readouterr().out  # an identical config still resumes, nothing reruns
     assert main(["report", "--results", str(results), "--out", str(out), "--reps", "50"]) == 0
     agg = pd.read_csv(out / "aggregates.csv")
-    assert {"dppo", "dppo[actor_lr=3e-5]"} <= set(agg["method"])
+    assert {"dppo", "dppo[actor_lr=3e-05]"} <= set(agg["method"])
     assert "superseded" not in (out / "leaderboard.md").read_text().lower()
