@@ -59,7 +59,8 @@ def customize_budget(budget: Budget, overrides: dict[str, str]) -> Budget:
     out = apply_overrides(budget, overrides, prefix="budget.")
     for f in ("env_steps", "eval_every", "eval_episodes", "demo_episodes", "pretrain_steps", "seeds"):
         if not 1 <= getattr(out, f) <= BUDGET_MAX[f]:
-            raise UserError(f"--set budget.{f}={getattr(out, f)}: must be an integer in [1, {BUDGET_MAX[f]:,}]")
+            raise UserError(f"--set budget.{f}={getattr(out, f)}: must be a positive integer, "
+                            f"at most {BUDGET_MAX[f]:,}")
     return out
 
 
