@@ -144,6 +144,12 @@ class Method(ABC):
         rollouts). Used to plan budgets (`bench run --dry-run`, `bench list`)."""
         return cls.n_envs(cfg) * cfg.n_steps * env_spec.act_steps
 
+    def planned_iterations(self) -> int:
+        """Iterations the budget allows at env_steps_per_iteration each (a lower bound where episodes or
+        chunks end early)."""
+        per_iteration = self.env_steps_per_iteration(self.cfg, self.ctx.policy_spec)
+        return max(1, -(-self.ctx.budget.env_steps // max(1, per_iteration)))
+
     @abstractmethod
     def train_iteration(self) -> dict[str, float]:
         """One iteration: collect (through the context's collectors, which count env steps against the
@@ -235,7 +241,3 @@ class GroupMethod(Method):
         """At most n_groups x G whole episodes (fewer steps where episodes end before the time limit)."""
         return cls.n_envs(cfg) * env_spec.max_episode_steps
 
-    def planned_iterations(self) -> int:
-        """Iterations the budget allows if every episode runs to its time limit (a lower bound)."""
-        per_iteration = self.env_steps_per_iteration(self.cfg, self.ctx.policy_spec)
-        return max(1, -(-self.ctx.budget.env_steps // per_iteration))

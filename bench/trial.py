@@ -180,7 +180,7 @@ def _run(spec: TrialSpec, t0: float):
         t0 = time.perf_counter() - saved["wall_s"]
         resume_exact = ctx.restore_training_state(state_from_tensors(saved.get("training")), len(records) - 1)
     ticker = Ticker(spec.label, budget.env_steps, "env steps", every_s=PROGRESS_EVERY_S, upper_bound=False)
-    planned = -(-budget.env_steps // max(1, method.env_steps_per_iteration(cfg, policy_spec)))  # a lower bound
+    planned = method.planned_iterations()
     with trial_log(spec.log, spec.log_dir, run_name(tid), {**asdict(cfg), "config_hash": chash}, curve) as log:
         if log and saved is None:
             log.log_eval(records[0])  # the pretrained policy's evaluation, at env step 0

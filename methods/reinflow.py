@@ -106,7 +106,7 @@ class ReinFlow(OnPolicyMethod):
     Config = ReinFlowConfig
     policy_family = "flow"
     eval_sampler = "flow-ode"
-    transient = (*OnPolicyMethod.transient, "actor_params", "planned_iterations")
+    transient = (*OnPolicyMethod.transient, "actor_params")
     presets = {
         # ReinFlow's robomimic state config (transport): task gamma 0.999, narrower noise from a (128, 128)
         # noise network, target KL 0.01, entropy 0.01, 50 envs, batch 10,000; its n_critic_warmup_itr 2
@@ -127,8 +127,6 @@ class ReinFlow(OnPolicyMethod):
                                             weight_decay=cfg.critic_weight_decay)
         self.start_rollouts()
         self.scaler = RunningReturnStd(cfg.n_envs, gamma=cfg.gamma) if cfg.reward_scaling else None
-        per_iteration = self.env_steps_per_iteration(cfg, ctx.policy_spec)
-        self.planned_iterations = max(1, -(-ctx.budget.env_steps // per_iteration))
         self.max_std = cfg.max_std  # the current upper noise bound (learn_decay moves it)
         self.noise.set_range(cfg.min_std, self.max_std)
 
@@ -201,7 +199,7 @@ class ReinFlow(OnPolicyMethod):
         schedule is indexed by the 0-based number of the iteration just finished, as the reference's."""
         cfg = self.cfg
         if cfg.noise_schedule == "learn_decay":
-            self.max_std = decayed_max_std(self.iteration - 1, self.planned_iterations, cfg.min_std, cfg.max_std,
+            self.max_std = decayed_max_std(self.iteration - 1, self.planned_iterations(), cfg.min_std, cfg.max_std,
                                            cfg.max_noise_hold_ratio, cfg.max_noise_decay_ratio)
             self.noise.set_range(cfg.min_std, self.max_std)
         return {"max_std": self.max_std}

@@ -280,10 +280,10 @@ def test_reinflow_noise_bound_after_the_first_iteration_is_the_schedule_at_zero(
     try:
         cfg = method.cfg
         method.train_iteration()
-        want = decayed_max_std(0, method.planned_iterations, cfg.min_std, cfg.max_std, 0.0, cfg.max_noise_decay_ratio)
+        want = decayed_max_std(0, method.planned_iterations(), cfg.min_std, cfg.max_std, 0.0, cfg.max_noise_decay_ratio)
         assert method.max_std == want == cfg.max_std
         method.train_iteration()
-        assert method.max_std == decayed_max_std(1, method.planned_iterations, cfg.min_std, cfg.max_std, 0.0,
+        assert method.max_std == decayed_max_std(1, method.planned_iterations(), cfg.min_std, cfg.max_std, 0.0,
                                                  cfg.max_noise_decay_ratio) < cfg.max_std
     finally:
         ctx.env.close()
