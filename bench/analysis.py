@@ -25,14 +25,13 @@ from dataclasses import dataclass, field
 import numpy as np
 import pandas as pd
 
-from bench import stats
+from bench import comparisons, stats
 from bench.results import method_labels
 
 AXES = {"env_steps": "env steps", "wall_s": "wall-clock seconds after the first evaluation",
         "nfe": "NFE (training forward passes per sample)"}
 GRID_POINTS = 32
 TAU_POINTS = 101
-MIN_RANK_RUNS = 2  # fewer runs per task: no interval, no rank
 UNRANKED = "-"
 MIN_CLAIM_SEEDS = 5  # fewer seeds per task: the report flags the claim (rliable's practice: >= 5 runs)
 
@@ -71,7 +70,9 @@ class GroupResult:
     their intervals, compute and samplers (own_score: the final score under the method's own sampler);
     task_curves: {(task, method): (grid, point, low, high, runs)}; ranks: {method: rank as printed};
     compute: {method: mean env steps, optimizer steps, NFE, wall seconds per ranked run, and
-    "eval_sampler"}."""
+    "eval_sampler"}; pairs: the paired verdicts (comparisons.Pair) of the tested methods; power: their power
+    line (comparisons.power_line); collapsed: {method: fraction of its runs that fell} for the methods that did
+    not learn here."""
 
     group: Group
     aggregates: dict[str, dict[str, Interval]]
@@ -85,6 +86,9 @@ class GroupResult:
     task_curves: dict[tuple[str, str], tuple]
     ranks: dict[str, str]
     compute: dict[str, dict]
+    pairs: list[comparisons.Pair] = field(default_factory=list)
+    power: dict = field(default_factory=dict)
+    collapsed: dict[str, float] = field(default_factory=dict)
 
 
 @dataclass
@@ -94,6 +98,7 @@ class Analysis:
     groups: list[GroupResult]
     superseded: pd.DataFrame
     basis: str = "common"  # the evaluation sampler every score is under (on_basis)
+    margin: float = comparisons.MARGIN  # the equivalence margin of the paired verdicts, in points
 
 
 def final_rows(df: pd.DataFrame) -> tuple[pd.DataFrame, pd.DataFrame]:
@@ -227,8 +232,10 @@ def on_basis(df: pd.DataFrame, basis: str) -> pd.DataFrame:
     return df
 
 
-def analyze(df: pd.DataFrame, reps: int, seed: int, basis: str = "common") -> Analysis:
-    """Everything the report shows, as plain tables and arrays, scored under `basis` (`on_basis`)."""
+def analyze(df: pd.DataFrame, reps: int, seed: int, basis: str = "common",
+            margin: float = comparisons.MARGIN) -> Analysis:
+    """Everything the report shows, as plain tables and arrays, scored under `basis` (`on_basis`); "similar"
+    verdicts within ±margin points."""
     df = with_overall(on_basis(df, basis))
     df = df.assign(method=method_labels(df))  # a trial given other settings is its own row (a variant)
     final, superseded = final_rows(df)
@@ -236,8 +243,11 @@ def analyze(df: pd.DataFrame, reps: int, seed: int, basis: str = "common") -> An
     curves = run_curves(df, final)
     tid = {(r.suite, r.budget, r.task, r.method, int(r.seed)): r.trial_id
            for r in final[["suite", "budget", "task", "method", "seed", "trial_id"]].itertuples(index=False)}
-    out = Analysis([], superseded, basis)
-    firsts = df[(df["status"] == "ok") & (df["eval_index"] == 0)]
+    out = Analysis([], superseded, basis, margin)
+    evals = df[(df["status"] == "ok") & (df["eval_index"] >= 0)]
+    se_of = dict(zip(zip(evals["trial_id"], evals["eval_index"].astype(int)), comparisons.score_se(evals)))
+    final_se = {t: se_of.get((t, int(i)), np.nan) for t, i in zip(final["trial_id"], final["eval_index"])}
+    firsts = evals[evals["eval_index"] == 0]
     start_scores = dict(zip(firsts["trial_id"], firsts["normalized_score"].astype(np.float64)))
     for grp in groups:
         lab = (grp.suite, grp.budget)
@@ -248,6 +258,15 @@ def analyze(df: pd.DataFrame, reps: int, seed: int, basis: str = "common") -> An
         gain_agg = stats.interval_estimates({m: grp.matrices[m] - starts[m] for m in starts}, ["iqm"], reps, seed,
                                             label=(*lab, "improvement"))
         poi = stats.improvement_matrix(grp.matrices, reps=reps, seed=seed, label=lab)
+        cells = {m: [[tid[(grp.suite, grp.budget, t, m, s)] for t in grp.tasks] for s in grp.seeds[m]]
+                 for m in grp.matrices}
+        fell = {m: comparisons.fell(starts[m], grp.matrices[m], [[se_of.get((i, 0), np.nan) for i in row]
+                                                                 for row in cells[m]],
+                                    [[final_se[i] for i in row] for row in cells[m]]) for m in cells}
+        collapsed = {m: float(f.mean()) for m, f in fell.items() if f.mean() > 0.5}
+        tested = {m: x for m, x in grp.matrices.items()
+                  if m not in collapsed and len(grp.seeds[m]) >= comparisons.MIN_SEEDS}
+        pairs = comparisons.compare(tested, grp.seeds, margin=margin)
         allv = np.concatenate([m.ravel() for m in grp.matrices.values()]) if grp.matrices else np.zeros(1)
         taus = np.linspace(min(0.0, np.floor(allv.min())), max(100.0, np.ceil(allv.max())), TAU_POINTS)
         prof = {m: stats.performance_profile_ci(x, taus, reps, stats.stream_seed(seed, lab, m, "profile"))
@@ -288,7 +307,8 @@ def analyze(df: pd.DataFrame, reps: int, seed: int, basis: str = "common") -> An
         compute = {m: run_compute(v, grp.seeds.get(m)) | {"eval_sampler": samplers(v)}
                    for m, v in fin.groupby("method", sort=True)}
         out.groups.append(GroupResult(grp, agg, start_agg, gain_agg, poi, taus, prof, eff, per_task, task_curves,
-                                      _ranks(agg, grp.seeds), compute))
+                                      _ranks(agg, sorted(tested), pairs), compute, pairs,
+                                      comparisons.power_line(pairs, len(grp.tasks)), collapsed))
     out.groups.sort(key=lambda r: (r.group.suite != ALL_SUITES, r.group.suite, r.group.budget))
     return out
 
@@ -304,13 +324,10 @@ def run_compute(rows: pd.DataFrame, seeds: list[int] | None) -> dict[str, float]
             for k in ("env_steps", "grad_steps", "nfe", "wall_s")}
 
 
-def _ranks(agg: dict, seeds: dict[str, list[int]]) -> dict[str, str]:
-    """IQM ranks that only the CIs separate; '=k' marks a shared rank. A method with a single run per
-    task has no interval (a bootstrap of one run is a point) and is not ranked ('-')."""
-    names = sorted(m for m in agg if len(seeds.get(m, ())) >= MIN_RANK_RUNS)
-    ranks = stats.separated_ranks([agg[m]["iqm"][0] for m in names], [agg[m]["iqm"][1] for m in names],
-                                  [agg[m]["iqm"][2] for m in names])
-    out = {m: (f"={r}" if ranks.count(r) > 1 else str(r)) for m, r in zip(names, ranks)}
+def _ranks(agg: dict, tested: list[str], pairs: list[comparisons.Pair]) -> dict[str, str]:
+    """Ranks by the paired verdicts (comparisons.ranks) among the tested methods; '-' for the others (one run
+    per task, or did not learn here)."""
+    out = comparisons.ranks(tested, pairs)
     return {m: out.get(m, UNRANKED) for m in sorted(agg)}
 
 
@@ -334,6 +351,9 @@ def long_rows(result: Analysis) -> list[dict]:
         for (a, b), (p, lo, hi) in sorted(r.poi.items()):
             add(g, "probability_of_improvement", "P(method > versus)", p, lo, hi, a, b,
                 n_runs=len(g.seeds[a]), n_tasks=len(g.tasks))
+        for q in r.pairs:
+            add(g, "paired_difference", "mean of method - versus over (task, seed) cells", q.mean, q.low, q.high,
+                q.method, q.versus, n_runs=q.units, n_tasks=len(g.tasks))
         for m, (p, lo, hi) in r.profiles.items():
             for k, tau in enumerate(r.taus):
                 add(g, "performance_profile", "fraction of runs > tau", p[k], lo[k], hi[k], m, x=float(tau),

@@ -53,6 +53,32 @@ def aggregate_intervals(g: Group, agg: dict) -> object:
     return fig
 
 
+def headline(r: GroupResult) -> object:
+    """Each method's final IQM with its 95% CI (a bar; none with one run per task), its pretrained IQM (an open
+    circle) and an arrow from start to final; methods that did not learn here are marked."""
+    from matplotlib.figure import Figure
+
+    g, agg = r.group, r.aggregates
+    names = sorted(agg, key=lambda m: (-agg[m]["iqm"][0], m))
+    cols = colors(g.methods)
+    fig = Figure(figsize=(7, 0.9 + 0.34 * max(2, len(names))), dpi=100, layout="constrained")
+    ax = fig.subplots()
+    for i, m in enumerate(names):
+        p, lo, hi = agg[m]["iqm"]
+        start = r.pretrained[m]["iqm"][0]
+        if len(g.seeds[m]) > 1:
+            ax.plot([lo, hi], [i, i], color=cols[m], lw=5, alpha=0.55, solid_capstyle="butt")
+        ax.annotate("", xy=(p, i), xytext=(start, i), arrowprops={"arrowstyle": "->", "color": "0.4", "lw": 1})
+        ax.plot([start], [i], "o", mfc="white", mec="0.3", ms=6)
+        ax.plot([p], [i], "o", color=cols[m], mec="black", ms=6)
+    labels = [f"{m}  ({r.ranks[m]}{', did not learn' if m in r.collapsed else ''})" for m in names]
+    ax.set_yticks(range(len(names)), labels)
+    ax.invert_yaxis()
+    ax.set_xlabel("IQM normalized score: open circle pretrained, dot final, bar 95% CI")
+    ax.set_title(f"{g.label}: start -> final (rank by paired tests)")
+    return fig
+
+
 def performance_profiles(g: Group, taus: np.ndarray, prof: dict) -> object:
     from matplotlib.figure import Figure
 
@@ -155,7 +181,8 @@ def group_figures(r: GroupResult) -> dict[str, tuple[bytes, bytes]]:
     with matplotlib.rc_context(RC):
         builders = []
         if g.matrices:
-            builders += [("aggregates", lambda: aggregate_intervals(g, r.aggregates)),
+            builders += [("headline", lambda: headline(r)),
+                         ("aggregates", lambda: aggregate_intervals(g, r.aggregates)),
                          ("profiles", lambda: performance_profiles(g, r.taus, r.profiles))]
             if len(g.matrices) > 1:
                 builders.append(("improvement", lambda: improvement_heatmap(g, r.poi)))

@@ -10,29 +10,32 @@ apart from the one "Generated <timestamp>" line of leaderboard.md and leaderboar
 from __future__ import annotations
 
 import base64
+import dataclasses
 import html
 import json
 import math
 import os
-import re
 from datetime import UTC, datetime
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 
-from bench import analysis, stats
+from bench import analysis, report_screen, stats
 from bench import results as res
 from bench.analysis import Analysis, GroupResult
 from bench.errors import UserError
+from bench.names import safe_name
+from bench.paired import ALPHA, MARGIN, POWER
 
 Cell = str | tuple[str, float]  # text, or (text, sort key)
 Table = tuple[list[str], list[list[Cell]]]
 
 
-def _ci(t: tuple[float, float, float], nd: int = 1) -> Cell:
+def _ci(t: tuple[float, float, float], nd: int = 1, runs: int = 2) -> Cell:
+    """An estimate with its interval; with one run, the estimate alone (a bootstrap of one run is a point)."""
     p, lo, hi = t
-    return (f"{p:.{nd}f} [{lo:.{nd}f}, {hi:.{nd}f}]", p)
+    return (f"{p:.{nd}f} [{lo:.{nd}f}, {hi:.{nd}f}]" if runs > 1 else f"{p:.{nd}f} (1 run)", p)
 
 
 def _num(v: float, nd: int = 2) -> Cell:
@@ -40,7 +43,7 @@ def _num(v: float, nd: int = 2) -> Cell:
 
 
 def _slug(text: str) -> str:
-    return re.sub(r"[^A-Za-z0-9._-]+", "-", str(text))
+    return safe_name(text, "-")
 
 
 def aggregate_table(r: GroupResult) -> Table:
@@ -48,13 +51,16 @@ def aggregate_table(r: GroupResult) -> Table:
     names = sorted(agg, key=lambda m: (-agg[m]["iqm"][0], m))
     comp = r.compute
     order = {m: int(ranks[m].lstrip("=")) if ranks[m] != analysis.UNRANKED else 10**6 for m in ranks}
-    rows = [[(ranks[m], order[m]), m, comp[m]["eval_sampler"], str(len(g.tasks)), str(len(g.seeds[m])),
-             _ci(r.pretrained[m]["iqm"]), _ci(agg[m]["iqm"]), _ci(r.improvement[m]["iqm"]),
-             _ci(agg[m]["mean"]), _ci(agg[m]["median"]), _ci(agg[m]["optimality_gap"]),
+    n = {m: len(g.seeds[m]) for m in names}
+    rows = [[(ranks[m], order[m]), m + (" (no optimizer step)" if not comp[m]["grad_steps"] > 0 else "")
+             + (" (did not learn here)" if m in r.collapsed else ""), comp[m]["eval_sampler"], str(len(g.tasks)),
+             str(n[m]), _ci(r.pretrained[m]["iqm"], runs=n[m]), _ci(agg[m]["iqm"], runs=n[m]),
+             _ci(r.improvement[m]["iqm"], runs=n[m]), _ci(agg[m]["mean"], runs=n[m]),
+             _ci(agg[m]["median"], runs=n[m]), _ci(agg[m]["optimality_gap"], runs=n[m]),
              _num(comp[m]["env_steps"], 0), _num(comp[m]["grad_steps"], 0), _num(comp[m]["nfe"], 0),
              _num(comp[m]["wall_s"], 0)]
             for m in names]
-    return ["rank (IQM)", "method", "eval sampler", "tasks", "runs/task", "pretrained IQM", "IQM",
+    return ["rank (paired)", "method", "eval sampler", "tasks", "runs/task", "pretrained IQM", "IQM",
             "improvement IQM", "mean", "median", "optimality gap", "env steps/run", "optimizer steps/run", "NFE/run",
             "wall s/run"], rows
 
@@ -70,9 +76,9 @@ def headline_table(result: Analysis) -> Table:
         row: list[Cell] = [m, analysis.merge_samplers(used)]
         for r in groups:
             if m in r.aggregates:
-                p, lo, hi = r.aggregates[m]["iqm"]
-                row.append((f"{p:.1f} [{lo:.1f}, {hi:.1f}] rank {r.ranks[m]}, {len(r.group.seeds[m])} "
-                            f"run(s)/task", p))
+                n = len(r.group.seeds[m])
+                row.append((f"{_text(_ci(r.aggregates[m]['iqm'], runs=n))} rank {r.ranks[m]}, {n} run(s)/task",
+                            r.aggregates[m]["iqm"][0]))
             else:
                 row.append("not in the aggregates")
         rows.append(row)
@@ -96,8 +102,9 @@ def task_table(r: GroupResult) -> Table:
 
 
 def poi_table(r: GroupResult) -> Table:
-    names = sorted(r.group.matrices)
-    rows = [[x] + ["—" if x == y else _ci(r.poi[(x, y)], 2) for y in names] for x in names]
+    names, seeds = sorted(r.group.matrices), r.group.seeds
+    rows = [[x] + ["—" if x == y or min(len(seeds[x]), len(seeds[y])) < 2 else _ci(r.poi[(x, y)], 2)
+                   for y in names] for x in names]
     return ["P(row > column)"] + names, rows
 
 
@@ -191,21 +198,22 @@ tbody tr:nth-child(even){background:#f8f8f8}figure{display:inline-block;margin:.
 img{max-width:100%}figcaption{font-size:12px;color:#555}"""
 INTRO = ("Score: normalized score of each trial's final evaluation (not best-so-far), 0-100. Per (suite, budget), "
          "IQM, mean, median and optimality gap over a (runs x tasks) matrix per method, with 95% "
-         "stratified-bootstrap CIs (runs resampled within each task). Rank = 1 + the number of methods whose IQM CI "
-         "lies entirely above the method's own ('=k': shared; overlap is not transitive, so two overlapping "
-         "methods differ in rank only where a third separates from one of them; '-': one run per task, no "
-         "interval, no rank). Beside the final IQM: the "
-         "IQM of the same runs' pretrained scores (env step 0, the shared checkpoint) and of their improvements "
-         "(final - pretrained, per run). "
-         "P(X > Y): Mann-Whitney U / (n m) averaged over tasks, ties count 1/2.")
+         "stratified-bootstrap CIs (runs resampled within each task; none with one run per task). Beside the "
+         "final IQM: the IQM of the same runs' pretrained scores (env step 0, the shared checkpoint) and of their "
+         "improvements (final - pretrained, per run). Rank and verdicts: paired tests, described under each "
+         "group's paired comparisons. P(X > Y): Mann-Whitney U / (n m) averaged over tasks, ties count 1/2 "
+         "(not shown with one run per task).")
 
 
-def _sections(df: pd.DataFrame, result: Analysis, figs: dict[str, dict[str, tuple[bytes, bytes]]]) -> list[tuple]:
-    """The report as (kind, payload) items: ("h2"|"h3"|"p", text), ("table", Table, id), ("figs", [(name, png)])."""
-    out: list[tuple] = []
+def _sections(df: pd.DataFrame, result: Analysis, figs: list[dict[str, tuple[bytes, bytes]]],
+              diagnostics: str | None = None) -> list[tuple]:
+    """The report as (kind, payload) items: ("h2"|"h3"|"p", text), ("table", Table, id), ("figs", [(name, png)]),
+    ("links", [(text, href)]). First the first screen (report_screen), then the dense tables."""
+    out: list[tuple] = report_screen.first_screen(result, figs, diagnostics) if result.groups else []
     if result.groups:
         out += [("h2", "Headline: final IQM per suite"),
-                ("p", "Each group's final-score IQM with its 95% CI and rank (details in its section below)."),
+                ("p", "Each group's final-score IQM with its 95% CI and rank by paired tests ('-': not ranked: one "
+                      "run per task, or did not learn here; details in its section below)."),
                 ("table", headline_table(result), "headline")]
     for i, r in enumerate(result.groups):
         g = r.group
@@ -226,12 +234,18 @@ def _sections(df: pd.DataFrame, result: Analysis, figs: dict[str, dict[str, tupl
         if g.dropped:
             out += [("p", "Runs dropped from the aggregates (kept in the per-task table):"),
                     ("table", _records_table(g.dropped, ["task", "method", "seed", "reason"]), f"drop{i}")]
+        out += [("h3", "Paired comparisons"), ("p", report_screen.paired_rules(result.margin)),
+                ("p", report_screen.verdict_sentence(r, result.margin)),
+                ("p", report_screen.power_sentence(r.power, len(g.tasks))),
+                ("table", report_screen.paired_table(r, result.margin), f"pair{i}")]
+        if r.collapsed:
+            out += [("h3", "Did not learn here"), ("table", report_screen.collapsed_table(r), f"fell{i}")]
         out += [("h3", "Probability of improvement"), ("table", poi_table(r), f"poi{i}"),
                 ("h3", "Per task"), ("table", task_table(r), f"task{i}"),
                 ("h3", "Missing runs"), ("p", "(task, method) cells with fewer finished seeds than the group's seeds."),
                 ("table", _records_table(g.missing, ["task", "method", "seeds", "expected", "missing_seeds",
                                                      "reason"]), f"miss{i}"),
-                ("h3", "Figures"), ("figs", [(n, p) for n, (p, _) in figs[i].items()])]
+                ("h3", "Figures"), ("figs", [(n, p) for n, (p, _) in figs[i].items() if not n.endswith("_headline")])]
     out += [("h2", "Failed trials"), ("table", failed_table(df), "failed")]
     sup = result.superseded
     if len(sup):
@@ -282,6 +296,10 @@ def render_html(sections: list[tuple], prov: list[tuple[str, str]], stamp: str) 
 
 
 def _json_safe(v):
+    if isinstance(v, dict):
+        return {str(k): _json_safe(x) for k, x in v.items()}
+    if isinstance(v, list | tuple):
+        return [_json_safe(x) for x in v]
     if isinstance(v, float) and not math.isfinite(v):
         return None
     if isinstance(v, np.integer):
@@ -298,18 +316,21 @@ def write_numbers(out_dir: Path, result: Analysis, reps: int, seed: int) -> None
     frame = pd.DataFrame(rows, columns=cols)
     frame.to_csv(out_dir / "aggregates.csv", index=False, float_format="%.10g")
     groups = [{"suite": r.group.suite, "budget": r.group.budget, "tasks": r.group.tasks,
-               "methods": r.group.methods, "seeds_used": r.group.seeds, "ranks_iqm": r.ranks,
+               "methods": r.group.methods, "seeds_used": r.group.seeds, "ranks_paired": r.ranks,
+               "pairs": [dataclasses.asdict(q) for q in r.pairs], "power": r.power, "collapsed": r.collapsed,
                "excluded": r.group.excluded, "dropped": r.group.dropped, "missing": r.group.missing}
               for r in result.groups]
     doc = {"settings": {"reps": reps, "seed": seed, "level": stats.LEVEL, "gamma": stats.GAMMA,
+                        "paired": {"test": "two-sided paired t, Holm over the group's pairs", "alpha": ALPHA,
+                                   "equivalence": "TOST, Holm", "margin": result.margin, "power": POWER},
                         "bootstrap": "stratified over runs within tasks; percentile intervals",
                         "grid_points": analysis.GRID_POINTS, "tau_points": analysis.TAU_POINTS},
-           "groups": groups, "rows": [{k: _json_safe(v) for k, v in row.items()} for row in rows]}
+           "groups": _json_safe(groups), "rows": [{k: _json_safe(v) for k, v in row.items()} for row in rows]}
     (out_dir / "aggregates.json").write_text(json.dumps(doc, indent=1, sort_keys=True, default=_json_safe) + "\n")
 
 
 def generate(results_dirs: Path | list[Path], out_dir: Path, reps: int = stats.DEFAULT_REPS,
-             seed: int = stats.DEFAULT_SEED, basis: str = "common") -> dict[str, Path]:
+             seed: int = stats.DEFAULT_SEED, basis: str = "common", margin: float = MARGIN) -> dict[str, Path]:
     """Write the report for one or more results directories (merged, see `bench.results.load_many`);
     -> {"markdown", "html", "csv", "json", "figures"} paths."""
     if int(reps) < 1:
@@ -323,7 +344,7 @@ def generate(results_dirs: Path | list[Path], out_dir: Path, reps: int = stats.D
     fig_dir.mkdir(parents=True, exist_ok=True)
     if basis not in analysis.SCORE_BASES:
         raise UserError(f"--scores {basis}: accepted: {', '.join(analysis.SCORE_BASES)}")
-    result = analysis.analyze(df, int(reps), int(seed), basis)
+    result = analysis.analyze(df, int(reps), int(seed), basis, float(margin))
 
     from bench.plots import group_figures
 
@@ -336,19 +357,20 @@ def generate(results_dirs: Path | list[Path], out_dir: Path, reps: int = stats.D
             (fig_dir / f"{n}.svg").write_bytes(svg)
         figs.append(named)
     write_numbers(out_dir, result, int(reps), int(seed))
-    sections, prov = _sections(df, result, figs), provenance(df, int(reps), int(seed), basis)
-    videos = [(v.name, os.path.relpath(v, out_dir)) for d in dirs for v in sorted((d / "videos").glob("*.mp4"))]
-    if videos:  # written by `bench eval --video <results>/videos`
-        sections += [("h2", "Videos"), ("links", videos)]
-    stamp = datetime.now(UTC).isoformat(timespec="seconds")
-    (out_dir / "leaderboard.md").write_text(render_md(sections, prov, stamp))
-    (out_dir / "leaderboard.html").write_text(render_html(sections, prov, stamp))
     from bench.curves import load_curves
     from bench.diagnostics import write_page
 
     curves = [load_curves(d) for d in dirs]
     curves = [c for c in curves if len(c)]
     diagnostics = write_page(pd.concat(curves, ignore_index=True) if curves else pd.DataFrame(), out_dir)
+    link = next((p.name for p in diagnostics if p.suffix == ".html"), None)
+    sections, prov = _sections(df, result, figs, link), provenance(df, int(reps), int(seed), basis)
+    videos = [(v.name, os.path.relpath(v, out_dir)) for d in dirs for v in sorted((d / "videos").glob("*.mp4"))]
+    if videos:  # written by `bench eval --video <results>/videos`
+        sections += [("h2", "Videos"), ("links", videos)]
+    stamp = datetime.now(UTC).isoformat(timespec="seconds")
+    (out_dir / "leaderboard.md").write_text(render_md(sections, prov, stamp))
+    (out_dir / "leaderboard.html").write_text(render_html(sections, prov, stamp))
     return {"markdown": out_dir / "leaderboard.md", "html": out_dir / "leaderboard.html",
             "csv": out_dir / "aggregates.csv", "json": out_dir / "aggregates.json", "figures": fig_dir,
             "diagnostics": diagnostics}

@@ -221,18 +221,3 @@ def curve_ci(curves: np.ndarray, func: Callable[[np.ndarray], np.ndarray] = iqm,
              seed: int = DEFAULT_SEED, level: float = LEVEL) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """curves (G, R, T): scores at G grid points -> (point (G,), low (G,), high (G,)); whole runs are resampled."""
     return bootstrap(curves, func, reps, seed, level)
-
-
-def separated_ranks(points: list[float], lows: list[float], highs: list[float],
-                    higher_is_better: bool = True) -> list[int]:
-    """Rank of each entry = 1 + the number of entries whose interval lies entirely on its better side.
-
-    Entries whose intervals overlap share a rank, so a rank claims only what the intervals separate."""
-    out = []
-    for lo, hi in zip(lows, highs):
-        if higher_is_better:
-            better = sum(1 for lo2 in lows if lo2 > hi)
-        else:
-            better = sum(1 for hi2 in highs if hi2 < lo)
-        out.append(1 + better)
-    return out

@@ -12,6 +12,8 @@ this is the overview.
 `--runs`: the per-run view the findings in `docs/results/leaderboard.md` count from: every run's start -> final
 per suite and task, how many runs of each method gained, held or fell, and head-to-head counts for method pairs.
 
+`--trends REPORT_DIR`: the report's paired verdicts for the pairs whose published trends the findings weigh.
+
 `--references`: `docs/results/reference-sweeps.md`, every run of the committed reference sweeps
 (`results/reference-*/`, written by `scripts/reference.sh`).
 
@@ -19,11 +21,13 @@ per suite and task, how many runs of each method gained, held or fell, and head-
     .venv/bin/python scripts/leaderboard_tables.py results/leaderboard --tables metaworld,robosuite gym
     .venv/bin/python scripts/leaderboard_tables.py results/leaderboard --runs > docs/results/leaderboard-runs.md
     .venv/bin/python scripts/leaderboard_tables.py results --references > docs/results/reference-sweeps.md
+    .venv/bin/python scripts/leaderboard_tables.py results/leaderboard --trends reports/leaderboard
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import textwrap
 from pathlib import Path
 
@@ -212,6 +216,51 @@ def references_doc(results_root: Path) -> str:
     return "\n\n".join(parts) + "\n"
 
 
+def trends_table(report_dir: Path, pairs: list[tuple[str, str]] = PAIRS) -> str:
+    """Markdown: the report's paired verdict (`aggregates.json`) for each pair of `pairs` in each group that tests
+    it, signed as `a - b`: cells, mean difference [95% CI], Holm-adjusted p of the paired t-test and of TOST, the
+    detectable difference (80% power) and the verdict. Pairs a group does not test (a method did not learn
+    there) are listed with the reason."""
+    doc = json.loads((Path(report_dir) / "aggregates.json").read_text())
+    lines = ["| a vs b | group | cells | a - b [95% CI] | p (Holm) | TOST ±5 p (Holm) | detectable difference | "
+             "verdict |", "|---|---|---|---|---|---|---|---|"]
+    for a, b in pairs:
+        for g in doc["groups"]:
+            label = f"{g['suite']} / {g['budget']}"
+            hit = [q for q in g["pairs"] if {q["method"], q["versus"]} == {a, b}]
+            if not hit:
+                why = ", ".join(m for m in (a, b) if m in g["collapsed"])
+                lines.append(f"| {a} vs {b} | {label} | - | - | - | - | - | not tested"
+                             f"{': ' + why + ' did not learn here' if why else ''} |")
+                continue
+            q = hit[0]
+            sign = 1 if q["method"] == a else -1
+            m, lo, hi = (sign * q["mean"], *sorted((sign * q["low"], sign * q["high"])))
+            mdd = "-" if q["mdd"] is None else f"{q['mdd']:.1f}"
+            lines.append(f"| {a} vs {b} | {label} | {q['units']} | {m:+.1f} [{lo:+.1f}, {hi:+.1f}] | "
+                         f"{q['p_holm']:.2g} | {q['p_tost_holm']:.2g} | {mdd} | {q['verdict']} |")
+    return "\n".join(lines)
+
+
+def power_table(report_dir: Path) -> str:
+    """Markdown: each group's power line from the report (`aggregates.json`): pairs tested, cells per pair, pooled
+    sd of the paired differences, the detectable difference at the strictest Holm threshold, the seeds per task
+    a 5- or 10-point difference would need, and the methods that did not learn there."""
+    doc = json.loads((Path(report_dir) / "aggregates.json").read_text())
+    lines = ["| group | pairs tested | cells per pair | pooled sd | detectable difference | seeds/task for 5 points "
+             "| for 10 points | did not learn here |", "|---|---|---|---|---|---|---|---|"]
+    for g in doc["groups"]:
+        pw = g["power"]
+        if not pw.get("pairs"):
+            continue
+        need = {float(k): v for k, v in pw["seeds_for"].items()}
+        fmt = lambda v: "-" if v is None else str(v)  # noqa: E731
+        lines.append(f"| {g['suite']} / {g['budget']} | {pw['pairs']} | {pw['units']} | {pw['sd']:.1f} | "
+                     f"{pw['mdd']:.1f} | {fmt(need[5.0])} | {fmt(need[10.0])} | "
+                     f"{', '.join(sorted(g['collapsed'])) or '-'} |")
+    return "\n".join(lines)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("results", type=Path)
@@ -220,7 +269,12 @@ def main() -> None:
     ap.add_argument("--runs", action="store_true", help="print docs/results/leaderboard-runs.md instead")
     ap.add_argument("--references", action="store_true",
                     help="print docs/results/reference-sweeps.md from RESULTS/reference-*/ instead")
+    ap.add_argument("--trends", type=Path, metavar="REPORT_DIR",
+                    help="print the paired verdicts of the published-trend pairs from REPORT_DIR/aggregates.json")
     args = ap.parse_args()
+    if args.trends:
+        print(trends_table(args.trends) + "\n\n" + power_table(args.trends))
+        return
     if args.references:
         print(references_doc(args.results), end="")
         return

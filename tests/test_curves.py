@@ -117,6 +117,8 @@ def test_report_writes_a_diagnostics_page_per_suite_and_method(tmp_path, capfd):
         assert f"## toy / smoke / {method}" in page
         assert (out / "figures" / f"diag_toy_smoke_{method}.png").stat().st_size > 1000
     assert "data:image/png;base64," in (out / "diagnostics.html").read_text()
+    assert '<a href="diagnostics.html">' in (out / "leaderboard.html").read_text()  # linked from the first screen
+    assert "(diagnostics.html)" in (out / "leaderboard.md").read_text()
 
 
 def wandb_records(path: Path):

@@ -35,6 +35,13 @@ def test_leaderboard_doc_tables_are_generated_from_the_committed_leaderboard():
     assert _generated_block(text) == want
 
 
+def test_leaderboard_findings_table_is_the_reports_paired_verdicts():
+    text = (ROOT / "docs/results/leaderboard.md").read_text()
+    block = text.split("<!-- generated: trends -->\n")[1].split("\n<!-- end generated: trends -->")[0]
+    report = ROOT / "reports/leaderboard"
+    assert block == leaderboard_tables.trends_table(report) + "\n\n" + leaderboard_tables.power_table(report)
+
+
 def test_leaderboard_doc_headline_is_the_reports_headline():
     doc = (ROOT / "docs/results/leaderboard.md").read_text().splitlines()
     report = (ROOT / "reports/leaderboard/leaderboard.md").read_text()

@@ -1,6 +1,7 @@
 """`bench report` on a small synthetic results directory: every output, determinism, failed/missing/dropped runs
 listed, and the HTML rendered by headless Chromium where it is installed."""
 
+import html
 import json
 import re
 import shutil
@@ -16,8 +17,8 @@ from bench.cli import main
 from bench.report import generate
 from bench.report_timing import synthetic_results
 
-FIGURES = ["aggregates", "profiles", "improvement", "efficiency_env_steps", "efficiency_wall_s", "efficiency_nfe",
-           "task_curves"]
+FIGURES = ["headline", "aggregates", "profiles", "improvement", "efficiency_env_steps", "efficiency_wall_s",
+           "efficiency_nfe", "task_curves"]
 CHROMIUM = shutil.which("chromium") or ("/usr/bin/chromium" if Path("/usr/bin/chromium").exists() else None)
 REPS = 200
 
@@ -131,6 +132,20 @@ def test_cli_report_with_reps(toy, capsys):
     assert json.loads((out / "aggregates.json").read_text())["settings"]["reps"] == 50
     assert main(["report", "--results", str(toy["results"]), "--out", str(out), "--reps", "0"]) == 2
     assert "--reps must be a positive integer" in capsys.readouterr().err
+    for bad in ("0", "-1", "nan", "inf", "five"):
+        assert main(["report", "--results", str(toy["results"]), "--out", str(out), "--margin", bad]) == 2
+        assert "--margin must be a number of normalized points" in capsys.readouterr().err
+
+
+def test_the_margin_decides_similar_verdicts(toy):
+    """A wider equivalence margin turns unresolved pairs into 'similar' ones (and never into differences)."""
+    df = res.load(toy["results"])
+    narrow, wide = (analyze(df, 50, 0, margin=m).groups[0] for m in (0.5, 60.0))
+    v = {(p.method, p.versus): p.verdict for p in narrow.pairs}
+    w = {(p.method, p.versus): p.verdict for p in wide.pairs}
+    assert v.keys() == w.keys() and v
+    assert all(w[k] == v[k] for k in v if ">" in v[k])
+    assert any(w[k].startswith("similar (within ±60)") and not v[k].startswith("similar") for k in v)
 
 
 def test_empty_results_is_a_user_error(tmp_path, capsys):
@@ -176,6 +191,28 @@ def test_chromium_renders_tables_and_figures(toy, tmp_path):
     original = (toy["a"] / "leaderboard.html").read_text().split('<table id="task0"')[1].split("</tbody>")[0]
     assert [float(v) for v in re.findall(r'<tr>(?:<td>[^<]*</td>){4}<td data-v="([^"]+)"',
                                          original)] != scores  # the script did reorder the rows
+
+
+FOLD_JS = """<script>window.addEventListener('load',()=>{const top=e=>e?Math.round(e.getBoundingClientRect().top
++window.scrollY):-1;const q=s=>document.querySelector(s);const p=[...document.querySelectorAll('p')];
+document.body.setAttribute('data-fold',JSON.stringify({h:window.innerHeight,
+figure:top(q('img[alt$="_headline"]')),power:top(p.find(e=>e.innerText.startsWith('Power:'))),
+verdicts:top(p.find(e=>e.innerText.startsWith('Paired verdicts'))),diagnostics:top(q('a[href="diagnostics.html"]')),
+dense:top(q('table'))}));});</script></body>"""
+
+
+@pytest.mark.skipif(CHROMIUM is None, reason="chromium is not installed (apt-get install chromium) to render the HTML")
+def test_chromium_first_screen_answers_which_method_and_how_sure(toy, tmp_path):
+    """Rendered at 1400 x 1000, the start -> final figure, the paired verdicts and the power line lie on the first
+    screen, and every dense table below them. (These results have no training curves, so no diagnostics page to
+    link: tests/test_curves.py checks the link.)"""
+    copy = tmp_path / "fold.html"
+    copy.write_text((toy["a"] / "leaderboard.html").read_text().replace("</body>", FOLD_JS))
+    r = _chromium(f"--user-data-dir={tmp_path / 'profile'}", "--window-size=1400,1000", "--dump-dom",
+                  copy.resolve().as_uri())
+    fold = json.loads(html.unescape(re.search(r'data-fold="([^"]+)"', r.stdout).group(1)))
+    assert 0 <= fold["figure"] < fold["verdicts"] < fold["power"] < fold["h"] and fold["diagnostics"] == -1, fold
+    assert fold["dense"] > fold["power"], fold
 
 
 def test_per_task_pretrained_score_and_improvement(toy):

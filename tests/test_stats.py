@@ -144,14 +144,6 @@ def test_curve_ci_shapes():
     assert lo[0] == hi[0] == 0.0 and np.all(lo <= p) and np.all(p <= hi)
 
 
-def test_separated_ranks():
-    # a [80, 90], b [70, 85] overlap a; c [60, 75] is separated from a only; d [10, 20] from all
-    lows, highs = [80, 70, 60, 10], [90, 85, 75, 20]
-    assert stats.separated_ranks([85, 78, 68, 15], lows, highs) == [1, 1, 2, 4]
-    # lower is better (optimality gap)
-    assert stats.separated_ranks([15, 68], [10, 60], [20, 75], higher_is_better=False) == [1, 2]
-
-
 def test_stream_seed_is_stable():
     assert stats.stream_seed(0, "a") == stats.stream_seed(0, "a") != stats.stream_seed(0, "b")
     assert 0 <= stats.stream_seed("x", 1, ("s", "b")) < 2**63
