@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import signal
 import sys
@@ -73,6 +74,8 @@ def _parser() -> argparse.ArgumentParser:
                      help="rank under each family's common evaluation sampler (default) or each method's own")
     rep.add_argument("--reps", default="2000", help="bootstrap replicates per interval (default 2000)")
     rep.add_argument("--seed", default="0", help="seed of the bootstrap resampling (default 0)")
+    rep.add_argument("--margin", default="5", help="equivalence margin of a 'similar' verdict, in normalized "
+                                                   "points (TOST; default 5)")
 
     perf = sub.add_parser("perf", help="throughput benchmark: env ceiling vs fine-tuning speed per method")
     perf.add_argument("--suite", default="toy")
@@ -97,6 +100,12 @@ def _parser() -> argparse.ArgumentParser:
     what = chk.add_mutually_exclusive_group(required=True)
     what.add_argument("--method", default=None, help="a registered method's name")
     what.add_argument("--suite", default=None, help="a registered suite's name")
+
+    ver = sub.add_parser("verify", help="check every file of a results directory (and the cache) against its "
+                                        "checksum; exit 1 on any mismatch")
+    ver.add_argument("--results", default="results", metavar="DIR", help="the results directory (default results)")
+    ver.add_argument("--cache", action="store_true",
+                     help="also the cache: pretrained policies and demonstrations (default: off)")
 
     ev = sub.add_parser("eval", help="evaluate an exported policy (<results>/policies/*.pt)")
     ev.add_argument("--policy", required=True, metavar="FILE")
@@ -195,6 +204,12 @@ def cmd_run(args) -> int:
         raise UserError("--gpus-per-trial must be >= 0")
     if args.memory_per_trial is not None and not args.memory_per_trial > 0:
         raise UserError(f"--memory-per-trial must be a positive number of MB, got {args.memory_per_trial:g}")
+    from bench.memory import MEMORY_FLOOR_MB
+
+    if args.memory_per_trial is not None and args.memory_per_trial < MEMORY_FLOOR_MB:
+        raise UserError(f"--memory-per-trial {args.memory_per_trial:g}: at least {MEMORY_FLOOR_MB} MB; the limit "
+                        "counts the whole trial process, whose imports (torch, the simulators, Ray) take ~400 MB "
+                        "before any work")
     from bench.device import resolve_device
 
     resolve_device(args.device, local=not (args.scheduler == "ray" and args.ray_address))  # remote GPUs: theirs
@@ -220,6 +235,13 @@ def cmd_run(args) -> int:
         print(to_json(out) if args.json else format_plan(out))
         return 0
     suite.check_available()
+    from bench.data import check_cache_dir
+
+    check_cache_dir()  # before the results directory is created
+    if args.scheduler == "ray" and args.ray_address:
+        from bench.scheduler import probe_address
+
+        probe_address(args.ray_address)
     if args.gpus_per_trial > 0 and (args.scheduler == "serial" or not args.ray_address):  # this machine's GPUs
         import torch
 
@@ -245,6 +267,14 @@ def cmd_run(args) -> int:
     return 0
 
 
+def check_output_dir(path: Path, flag: str) -> None:
+    """An output directory that exists as a directory and is writable, or can be created: else a UserError."""
+    from bench.data import directory_problem
+
+    if (problem := directory_problem(path)) is not None:
+        raise UserError(f"{flag} {path}: {problem}; pass a writable directory")
+
+
 def cmd_report(args) -> None:
     from bench.report import generate
 
@@ -258,7 +288,19 @@ def cmd_report(args) -> None:
         seed = int(args.seed)
     except ValueError:
         raise UserError(f"--seed must be an integer, got {args.seed!r}") from None
-    out = generate([Path(d) for d in args.results], Path(args.out), reps=reps, seed=seed, basis=args.scores)
+    try:
+        margin = float(args.margin)
+    except ValueError:
+        margin = math.nan
+    if not (math.isfinite(margin) and 0 < margin <= 100):
+        raise UserError(f"--margin must be a number of normalized points in (0, 100], got {args.margin!r}")
+    check_output_dir(Path(args.out), "--out")
+    try:
+        out = generate([Path(d) for d in args.results], Path(args.out), reps=reps, seed=seed, basis=args.scores,
+                       margin=margin)
+    except OSError as exc:  # read-only or full disk under --out
+        raise UserError(f"cannot write the report to {args.out} ({exc.strerror or type(exc).__name__}"
+                        f"{': ' + exc.filename if exc.filename else ''}); free space or pass another --out") from None
     files = [out["markdown"], out["html"], out["csv"], out["json"], *out["diagnostics"]]
     print(f"wrote {', '.join(map(str, files))} and {out['figures']}/")
 
@@ -269,8 +311,22 @@ def cmd_merge(args) -> None:
     for d in args.results:
         if not Path(d).is_dir():
             raise UserError(f"results directory {d!r} does not exist")
-    added = merge_dirs([Path(d) for d in args.results], Path(args.into))
+    check_output_dir(Path(args.into), "--into")
+    try:
+        added = merge_dirs([Path(d) for d in args.results], Path(args.into))
+    except OSError as exc:
+        raise UserError(f"cannot write into {args.into} ({exc.strerror or type(exc).__name__}); its table is "
+                        "unchanged (written atomically): free space or pass another --into") from None
     print(f"merged {added} new trial(s) into {args.into}")
+
+
+def cmd_verify(args) -> int:
+    from bench.data import cache_dir
+    from bench.verify import verify
+
+    if not Path(args.results).is_dir():
+        raise UserError(f"results directory {args.results!r} does not exist; pass --results DIR")
+    return verify(Path(args.results), cache_dir() if args.cache else None)
 
 
 def cmd_demos(args) -> None:
@@ -388,7 +444,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         args = _parser().parse_args(argv)
         handler = {"list": cmd_list, "run": cmd_run, "report": cmd_report, "merge": cmd_merge, "demos": cmd_demos,
-                   "perf": cmd_perf, "eval": cmd_eval, "check": cmd_check}[args.cmd]
+                   "perf": cmd_perf, "eval": cmd_eval, "check": cmd_check, "verify": cmd_verify}[args.cmd]
         return handler(args) or 0
     except UserError as exc:
         print(f"bench: error: {exc}", file=sys.stderr)

@@ -23,6 +23,7 @@ EXAMPLES = {
             "bench run --suite gym --tasks hopper --methods dppo --set dppo.actor_lr=3e-5",
             "bench run --config configs/leaderboard-quick.toml --seeds 1"],
     "merge": ["bench merge --results results-a results-b --into results"],
+    "verify": ["bench verify", "bench verify --results results/leaderboard --cache"],
     "report": ["bench report", "bench report --results results results-gpu --out reports --scores own"],
     "perf": ["bench perf --suite metaworld --tasks reach-v3",
              "bench perf --trial --suite metaworld --tasks reach-v3 --methods dppo --budget standard"],

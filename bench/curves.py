@@ -11,14 +11,14 @@ import csv
 import importlib.util
 import json
 import os
-import re
 from pathlib import Path
 from typing import Any
 
 import pandas as pd
 
 from bench.errors import UserError
-from bench.results import merge_trials, write_atomic
+from bench.names import safe_name
+from bench.results import merge_trials, read_checked, write_atomic
 
 CURVES_FILE = "curves.parquet"
 LOGGERS = ("tensorboard", "wandb", "csv")
@@ -54,11 +54,7 @@ def load_curves(results_dir: Path) -> pd.DataFrame:
     path = Path(results_dir) / CURVES_FILE
     if not path.exists():
         return pd.DataFrame(columns=CURVE_COLUMNS)
-    try:
-        return pd.read_parquet(path)
-    except Exception as exc:
-        raise UserError(f"cannot read {path} ({type(exc).__name__}); it is corrupt or truncated: move it away "
-                        "(the results table does not depend on it)") from None
+    return read_checked(path)
 
 
 def merge_curves(table: pd.DataFrame, new: pd.DataFrame) -> pd.DataFrame:
@@ -73,7 +69,7 @@ def write_curves(results_dir: Path, table: pd.DataFrame) -> None:
 
 def run_name(trial_id: str) -> str:
     """A trial id as one directory name."""
-    return re.sub(r"[^A-Za-z0-9._=-]+", "_", trial_id)
+    return safe_name(trial_id)
 
 
 class TrialLog:

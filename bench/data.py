@@ -16,6 +16,7 @@ from typing import TypeVar
 import numpy as np
 import torch
 
+from bench.errors import UserError
 from bench.progress import note
 
 T = TypeVar("T")
@@ -63,6 +64,27 @@ def cache_dir() -> Path:
     """Demos and checkpoints live outside the repository: $DIFFRL_BENCH_CACHE or ~/.cache/diffrl-bench."""
     root = os.environ.get("DIFFRL_BENCH_CACHE") or os.path.join(os.path.expanduser("~"), ".cache", "diffrl-bench")
     return Path(root)
+
+
+def directory_problem(path: Path) -> str | None:
+    """Why `path` cannot serve as an output directory (it, or its nearest existing parent, is a file or not
+    writable), or None when it is a writable directory or can be created. Nothing is created."""
+    probe = Path(path)
+    while not probe.exists() and probe != probe.parent:
+        probe = probe.parent
+    if not probe.is_dir():
+        return f"{probe} is a file, not a directory"
+    if not os.access(probe, os.W_OK | os.X_OK):
+        return f"{probe} is not writable"
+    return None
+
+
+def check_cache_dir() -> Path:
+    """The cache directory, proven usable before any work (`directory_problem`); else a UserError."""
+    root = cache_dir()
+    if (problem := directory_problem(root)) is not None:
+        raise UserError(f"cache directory {root}: {problem}; set DIFFRL_BENCH_CACHE to a writable directory")
+    return root
 
 
 def file_sha256(path: Path) -> str:

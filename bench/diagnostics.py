@@ -15,6 +15,7 @@ import pandas as pd
 
 from bench import stats
 from bench.curves import CURVE_COLUMNS
+from bench.names import safe_name
 
 GRID_POINTS = 32
 
@@ -90,7 +91,7 @@ def write_page(curves: pd.DataFrame, out_dir: Path) -> list[Path]:
           "median across seeds (one line per task), the band the interquartile range.", ""]
     body = [f"<h1>diffrl-bench training diagnostics</h1><p>{html.escape(md[2])}</p>"]
     for (suite, budget, method), c in curves.groupby(["suite", "budget", "method"], sort=True):
-        name = f"diag_{suite}_{budget}_{method}"
+        name = safe_name(f"diag_{suite}_{budget}_{method}")
         with matplotlib.rc_context(RC):
             png, svg = _render(figure(c, f"{suite} / {budget} / {method}"))
         (out_dir / "figures" / f"{name}.png").write_bytes(png)

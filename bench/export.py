@@ -5,13 +5,11 @@ A file holds plain tensors and data only (read with `torch.load(weights_only=Tru
 unpickles objects): the policy family, its network config, the policy-facing dims, the weights, the
 evaluation sampler (and DPPO's frozen early-step network), the normalizer, the raw env spec (action
 chunk, observation history) and the trial's provenance. Names carry the first 12 hex digits of the
-content's SHA-256 (`content_hash`), which loading checks."""
+content's SHA-256 (`bench.integrity.content_sha256`), also stored in the file, which loading checks."""
 
 from __future__ import annotations
 
-import hashlib
 import io
-import json
 import os
 from collections import deque
 from dataclasses import asdict, dataclass, fields
@@ -24,6 +22,7 @@ import torch
 
 from bench.data import Normalizer
 from bench.errors import UserError
+from bench.integrity import CHECKSUM_KEY, ChecksumError, content_sha256, verified
 from bench.policies.diffusion import SamplerConfig
 
 FORMAT = 1
@@ -73,50 +72,26 @@ def policy_blob(family: str, policy, normalizer: Normalizer, parts: EvalParts, p
             "deterministic": deterministic, "raw_spec": asdict(env_spec), "provenance": provenance}
 
 
-def content_hash(blob: Any) -> str:
-    """SHA-256 of a blob's content: keys in sorted order, tensors by dtype, shape and bytes, other
-    values as JSON. torch.save's bytes are no fingerprint: they carry a random serialization id and
-    depend on which equal strings happen to be one object."""
-    h = hashlib.sha256()
-
-    def feed(v):
-        if isinstance(v, dict):
-            h.update(b"{")
-            for k in sorted(v, key=str):
-                h.update(json.dumps(str(k)).encode())
-                feed(v[k])
-            h.update(b"}")
-        elif isinstance(v, list | tuple):
-            h.update(b"[")
-            for x in v:
-                feed(x)
-            h.update(b"]")
-        elif isinstance(v, torch.Tensor):
-            t = v.detach().cpu().contiguous()
-            h.update(f"T{t.dtype}{tuple(t.shape)}".encode())
-            h.update(t.view(torch.uint8).numpy().tobytes() if t.numel() else b"")
-        else:
-            h.update(json.dumps(v, sort_keys=True, default=str).encode())
-
-    feed(blob)
-    return h.hexdigest()
-
-
 def save_blob(out_dir: Path, stem: str, blob: dict[str, Any]) -> str:
     """Write `blob` as <out_dir>/<stem>-<hash12>.pt, hash12 its content hash (atomic), and the same as a
     model-hub folder <stem>-<hash12>/ (bench.hub) -> the file's name."""
     from bench.hub import save_folder
 
+    digest = content_sha256(blob)
+    blob = {**blob, CHECKSUM_KEY: digest}  # checked on every read, whatever the file is named
     buf = io.BytesIO()
     torch.save(blob, buf)
     data = buf.getvalue()
-    name = f"{stem}-{content_hash(blob)[:12]}.pt"
+    name = f"{stem}-{digest[:12]}.pt"
     out_dir.mkdir(parents=True, exist_ok=True)
     path = out_dir / name
     if not path.exists():
         tmp = out_dir / f".{name}.{os.getpid()}.tmp"
-        tmp.write_bytes(data)
-        os.replace(tmp, path)
+        try:
+            tmp.write_bytes(data)
+            os.replace(tmp, path)
+        finally:
+            tmp.unlink(missing_ok=True)  # a full disk leaves no partial file
     save_folder(out_dir, name.removesuffix(".pt"), blob)
     return name
 
@@ -140,8 +115,13 @@ def read_blob(path: Path) -> dict[str, Any]:
                         "tampered with or holds more than tensors and plain data); nothing was loaded") from None
     if not isinstance(blob, dict) or blob.get("format") != FORMAT:
         raise UserError(f"{path} is not an exported policy of format {FORMAT}")
+    try:
+        blob = verified(blob, Path(path).name)
+    except ChecksumError:
+        raise UserError(f"{path} does not match the checksum written with it: it was modified after export; "
+                        "nothing was loaded") from None
     stem_hash = (Path(path).name if Path(path).is_dir() else Path(path).stem).rpartition("-")[2]
-    if len(stem_hash) == 12 and content_hash(blob)[:12] != stem_hash:
+    if len(stem_hash) == 12 and content_sha256(blob)[:12] != stem_hash:
         raise UserError(f"{path} does not match the content hash in its name: it was modified after export")
     return blob
 
@@ -233,5 +213,12 @@ class LoadedPolicy:
 
 
 def load_policy(path: str | Path) -> LoadedPolicy:
-    """An exported policy from `<results>/policies/` (see LoadedPolicy)."""
-    return LoadedPolicy(read_blob(Path(path)))
+    """An exported policy from `<results>/policies/` (see LoadedPolicy); one that cannot be built (a field
+    missing or of the wrong kind, weights of other shapes) is a UserError."""
+    blob = read_blob(Path(path))
+    try:
+        return LoadedPolicy(blob)
+    except (KeyError, TypeError, ValueError, RuntimeError, AttributeError) as exc:
+        raise UserError(f"{path} is not a valid exported policy ({type(exc).__name__}: "
+                        f"{str(exc).splitlines()[0][:200] if str(exc) else 'a field is missing or wrong'}); "
+                        "nothing was loaded") from None

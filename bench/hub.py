@@ -70,12 +70,15 @@ def save_folder(out_dir: Path, name: str, blob: dict[str, Any]) -> Path:
     tmp = Path(out_dir) / f".{name}.{os.getpid()}.tmp"
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
-    tensors: dict[str, torch.Tensor] = {}
-    config = split_tensors(blob, tensors)
-    save_file(tensors, str(tmp / "model.safetensors"))
-    (tmp / "config.json").write_text(json.dumps(config, indent=1, sort_keys=True, default=str) + "\n")
-    (tmp / "README.md").write_text(model_card(blob, name))
-    os.replace(tmp, path)
+    try:
+        tensors: dict[str, torch.Tensor] = {}
+        config = split_tensors(blob, tensors)
+        save_file(tensors, str(tmp / "model.safetensors"))
+        (tmp / "config.json").write_text(json.dumps(config, indent=1, sort_keys=True, default=str) + "\n")
+        (tmp / "README.md").write_text(model_card(blob, name))
+        os.replace(tmp, path)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)  # a full disk leaves no partial folder
     return path
 
 

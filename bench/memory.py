@@ -15,6 +15,10 @@ import os
 import threading
 from collections.abc import Iterator
 
+# A trial's process holds ~330 MB after its imports (torch, numpy, gymnasium, the simulators) and a Ray worker's
+# ~70 MB more before any work; a --memory-per-trial below this fails every trial at its first sample.
+MEMORY_FLOOR_MB = 512
+
 
 class MemoryLimitExceeded(MemoryError):
     pass

@@ -9,7 +9,6 @@ from __future__ import annotations
 import copy
 import hashlib
 import math
-import os
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, fields, replace
@@ -21,6 +20,7 @@ import torch
 
 from bench.config import apply_overrides, stable_hash
 from bench.data import Normalizer, cache_dir, chunk_dataset, demo_quality, load_episodes, load_or_build, save_episodes
+from bench.integrity import load_tensors, save_tensors
 from bench.policies.diffusion import DiffusionConfig, DiffusionPolicy
 from bench.policies.flow import FlowConfig, FlowPolicy
 from bench.policies.gaussian import GaussianConfig, GaussianPolicy
@@ -179,7 +179,7 @@ def pretrain(suite, task: str, spec, family: str, settings: PolicySettings, step
     policy, normalizer = initial_policy(episodes, spec, family, settings, seed)
 
     def load(p):  # tensors and plain data only (never unpickles objects); raises on a damaged file
-        blob = torch.load(p, weights_only=True, map_location="cpu")
+        blob = load_tensors(p)  # its checksum verified (entries written before checksums are read as they are)
         policy.load_state_dict(blob["policy"])
         normalizer.load_state_dict(blob["normalizer"])
         return blob["info"]
@@ -196,9 +196,7 @@ def pretrain(suite, task: str, spec, family: str, settings: PolicySettings, step
         built.append(time.perf_counter() - t0)  # a timing: kept out of the (deterministic) cache entry
         info["device"] = torch.device(device).type
         info.update(cache_key=key, demo_key=demo_key, demo_quality=demo_quality(episodes))
-        tmp = p.with_suffix(f".tmp{os.getpid()}")
-        torch.save({"policy": policy.state_dict(), "normalizer": normalizer.state_dict(), "info": info}, tmp)
-        os.replace(tmp, p)
+        save_tensors(p, {"policy": policy.state_dict(), "normalizer": normalizer.state_dict(), "info": info})
 
     info = dict(load_or_build(path, load, build, what))
     info["weights_sha256"] = weights_sha256(policy)  # what a start depends on, told apart across machines

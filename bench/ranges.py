@@ -61,15 +61,22 @@ def check_ranges(owner: str, cfg: Any, declared: dict[str, tuple[float, float]],
         if isinstance(value, float) and not math.isfinite(value) and isinstance(default, float) \
                 and math.isfinite(default):
             raise UserError(f"{where} is not a finite number; {fix}")
-        if f.name in declared:
-            low, high, open_low = *declared[f.name], False
-        elif (rule := convention(f.name)) is not None and _inside(default, *rule):
-            low, high, open_low = rule  # a convention that its own default breaks does not fit that field
-        else:
+        rule = field_range(f.name, default, declared)
+        if rule is None:
             continue
+        low, high, open_low = rule
         if not _inside(value, low, high, open_low):
             bound = f"({low:g}" if open_low else f"[{low:g}"
             raise UserError(f"{where} is outside its range {bound}, {high:g}]; {fix}")
+
+
+def field_range(name: str, default: Any, declared: dict[str, tuple[float, float]]) -> tuple[float, float, bool] | None:
+    """The (low, high, low excluded) a field's value must lie in: declared, else its name's convention where its
+    own default fits it (a convention that its default breaks does not fit that field), else None."""
+    if name in declared:
+        return *declared[name], False
+    rule = convention(name)
+    return rule if rule is not None and _inside(default, *rule) else None
 
 
 def _inside(value: Any, low: float, high: float, open_low: bool) -> bool:

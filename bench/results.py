@@ -13,6 +13,7 @@ import pandas as pd
 
 from bench import RESULTS_SCHEMA_VERSION
 from bench.errors import UserError
+from bench.integrity import PREVIOUS, ChecksumError, read_table, write_table
 from bench.spec import VOLATILE_COLUMNS, TrialResult
 
 RESULTS_FILE = "results.parquet"
@@ -60,11 +61,8 @@ def load(results_dir: Path) -> pd.DataFrame:
     path = Path(results_dir) / RESULTS_FILE
     if not path.exists():
         return pd.DataFrame(columns=COLUMNS)
-    try:
-        df = pd.read_parquet(path)
-    except Exception as exc:
-        raise UserError(f"cannot read {path} ({type(exc).__name__}); it is corrupt or truncated: move it away "
-                        "to start fresh, or restore it from a backup") from None
+    df = read_checked(path)
+    check_schema(df, path)
     versions = set(df["schema_version"].dropna().astype(int)) if "schema_version" in df else {None}
     if versions - {RESULTS_SCHEMA_VERSION}:
         raise UserError(f"{path} has results schema version {sorted(versions, key=str)}; this bench reads version "
@@ -123,16 +121,54 @@ def write(results_dir: Path, df: pd.DataFrame) -> None:
 
 
 def write_atomic(path: Path, df: pd.DataFrame) -> None:
-    """Write a temporary file beside `path`, fsync, rename over it: a reader sees the old or the new table."""
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    """Write a temporary file beside `path`, fsync, rename over it: a reader sees the old or the new table, with
+    its checksum; the replaced one stays as `<path>.prev` (bench.integrity.write_table)."""
+    write_table(path, df)
+
+
+def read_checked(path: Path) -> pd.DataFrame:
+    """A table read with its checksum verified. A corrupt or truncated one is a UserError naming the last good
+    copy (`<path>.prev`, when it verifies) to restore."""
     try:
-        df.to_parquet(tmp, index=False)
-        with open(tmp, "rb") as fh:
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)  # the table on disk is the previous, complete one
-        raise
+        return read_table(path)
+    except Exception as exc:
+        why = "its content differs from its checksum" if isinstance(exc, ChecksumError) else type(exc).__name__
+        prev = path.with_name(path.name + PREVIOUS)
+        try:
+            read_table(prev)
+            fix = f"the last good copy is {prev}: restore it with `cp {prev} {path}`"
+        except Exception:
+            fix = "no good previous copy is kept: restore it from a backup, or move it away to start fresh"
+        raise UserError(f"{path} is corrupt ({why}); {fix}") from None
+
+
+SCHEMA_CHECKS = {"trial_id": "string", "status": "string", "seed": "integer", "eval_index": "integer"}
+SCORE_BOUND = 1e4  # |normalized score| beyond this is no score of any suite: a damaged or hand-edited table
+
+
+def check_schema(df: pd.DataFrame, path: Path) -> None:
+    """The columns every reader relies on, their kinds, and finite, bounded scores; a UserError otherwise."""
+    missing = [c for c in KEY + ["trial_id", "status", "eval_index", "normalized_score"] if c not in df]
+    if missing:
+        raise UserError(f"{path} is not a results table: it lacks column(s) {', '.join(missing)}")
+    for col, kind in SCHEMA_CHECKS.items():
+        ok = (pd.api.types.is_integer_dtype(df[col]) if kind == "integer" else
+              df[col].map(lambda v: isinstance(v, str)).all())
+        if not ok:
+            raise UserError(f"{path}: column {col} must hold {kind}s; the table is damaged or was edited by hand")
+    score = pd.to_numeric(df["normalized_score"], errors="coerce")
+    ok_rows = df["status"] == "ok"
+    bad = ok_rows & df["normalized_score"].notna() & ~(score.abs() <= SCORE_BOUND)
+    if bad.any():
+        row = df[bad].iloc[0]
+        raise UserError(f"{path}: trial {row['trial_id']} has normalized score {row['normalized_score']!r} (finite "
+                        f"and within ±{SCORE_BOUND:g} expected); the table is damaged or was edited by hand")
+    if "success_rate" in df:
+        sr = pd.to_numeric(df["success_rate"], errors="coerce")
+        bad = df["success_rate"].notna() & ~((sr >= 0) & (sr <= 1))
+        if bad.any():
+            raise UserError(f"{path}: trial {df[bad].iloc[0]['trial_id']} has a success rate outside [0, 1]; "
+                            "the table is damaged or was edited by hand")
 
 
 class ResultsLock:

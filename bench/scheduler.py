@@ -179,10 +179,6 @@ def run_sweep(grid: list[TrialSpec], results_dir: Path, scheduler: str = "ray", 
         def on_result(result: TrialResult):
             nonlocal table, curves
             ok = result.ok
-            if not ok:
-                failed_trials.append(result.spec.label)
-            prog.done += ok
-            prog.failed += not ok
             stamp = datetime.now(UTC).isoformat(timespec="seconds")
             merged = res.merge(table, res.records_to_frame(result, hashes[result.spec], stamp))
             key = {k: getattr(result.spec, k) for k in ("suite", "task", "method", "seed", "budget")}
@@ -194,12 +190,19 @@ def run_sweep(grid: list[TrialSpec], results_dir: Path, scheduler: str = "ray", 
                 res.write(results_dir, merged)
             except OSError as exc:
                 if exc.errno in (errno.ENOSPC, errno.EDQUOT):
+                    ckpt = checkpoint_path(result.spec, hashes[result.spec])
+                    kept = (f"{result.spec.label} keeps its checkpoint" if ckpt is not None and ckpt.exists()
+                            else f"{result.spec.label} will run again")
                     raise DiskFull(f"no space left writing {results_dir / res.RESULTS_FILE}: the "
-                                   f"{prog.done + prog.failed} trials finished before are saved, "
-                                   f"{result.spec.label} keeps its checkpoint; free space and rerun the "
-                                   "same command to resume") from None
+                                   f"{prog.done + prog.failed} trials finished before are saved, {kept}; free "
+                                   "space and rerun the same command to resume") from None
                 raise
+            # counted only once its rows are on disk: a stop's line says what is saved
             table, curves = merged, merged_curves
+            if not ok:
+                failed_trials.append(result.spec.label)
+            prog.done += ok
+            prog.failed += not ok
             ckpt = checkpoint_path(result.spec, hashes[result.spec])
             if ckpt is not None:
                 ckpt.unlink(missing_ok=True)  # only after its rows are safely on disk
@@ -274,7 +277,7 @@ def _progress(todo: list[TrialSpec], results_dir: Path, workers: int) -> Progres
     return Progress(len(todo), t0=time.time(), workers=workers, estimates=estimates, builds=builds)
 
 
-def _probe_address(address: str, timeout: float = 3.0) -> None:
+def probe_address(address: str, timeout: float = 3.0) -> None:
     """Fail in seconds, not after Ray's minute of retries, when nothing listens at host:port."""
     import socket
 
@@ -313,19 +316,9 @@ def _run_ray(todo, rev, workers, address, gpus, on_result, prog, stop: StopReque
         raise UserError("the ray scheduler needs the 'ray' package; install it or pass --scheduler serial") from None
     started = not ray.is_initialized()
     try:
-        if started:
-            # workers' output reaches the driver: their progress lines (experts, demos, pretraining)
-            kwargs = {"include_dashboard": False, "log_to_driver": True, "configure_logging": False}
-            if address:
-                _probe_address(address)
-                try:
-                    ray.init(address=address, **kwargs)
-                except Exception as exc:
-                    raise UserError(f"cannot reach Ray cluster at --ray-address {address} ({type(exc).__name__}); "
-                                    "check the address or omit it to start a local instance") from None
-            else:
-                # "local": a private instance, never another user's cluster found in /tmp/ray
-                ray.init(address="local", num_cpus=workers or os.cpu_count(), **kwargs)
+        if started and not _init_ray(ray, address, workers, stop):
+            return  # a SIGTERM while Ray started: nothing submitted
+        stop.install()  # again after ray.init, which installs its own SIGTERM handler
         avail = ray.cluster_resources()
         if gpus > 0 and avail.get("GPU", 0) < gpus:
             raise UserError(f"--gpus-per-trial {gpus} requested but the Ray cluster has {avail.get('GPU', 0)} GPUs; "
@@ -338,7 +331,6 @@ def _run_ray(todo, rev, workers, address, gpus, on_result, prog, stop: StopReque
             raise UserError(f"--memory-per-trial {todo[0].memory_mb:g} MB is more than the Ray cluster offers "
                             f"({avail.get('memory', 0) / 2**20:,.0f} MB); lower it")
         remote = ray.remote(num_cpus=todo[0].threads, num_gpus=gpus, max_retries=0, **memory)(run_trial)
-        stop.install()  # again after ray.init, which installs its own SIGTERM handler
         if stop.signum is not None:  # stopped while Ray started: nothing submitted
             return
         pending = {remote.remote(spec, rev): (spec, 1) for spec in todo}
@@ -372,6 +364,31 @@ def _run_ray(todo, rev, workers, address, gpus, on_result, prog, stop: StopReque
                 result.meta["attempts"] = attempt
                 on_result(result)
     finally:
-        if started and ray.is_initialized():
+        if started:  # also after an interrupted start: shutdown kills whatever processes this driver started
             ray.shutdown()
+
+
+def _init_ray(ray, address: str | None, workers: int | None, stop: StopRequest) -> bool:
+    """Start (or join) Ray -> False when a SIGTERM arrived meanwhile. ray.init installs a SIGTERM handler that
+    exits the process (status 15, no message) until `stop` takes the signal back: that exit is turned into a
+    stop request, so the sweep ends as every stopped sweep does (143, the usual line)."""
+    # workers' output reaches the driver: their progress lines (experts, demos, pretraining)
+    kwargs = {"include_dashboard": False, "log_to_driver": True, "configure_logging": False}
+    try:
+        if address:
+            probe_address(address)
+            try:
+                ray.init(address=address, **kwargs)
+            except Exception as exc:
+                raise UserError(f"cannot reach Ray cluster at --ray-address {address} ({type(exc).__name__}); "
+                                "check the address or omit it to start a local instance") from None
+        else:
+            # "local": a private instance, never another user's cluster found in /tmp/ray
+            ray.init(address="local", num_cpus=workers or os.cpu_count(), **kwargs)
+    except SystemExit as exc:
+        if exc.code != signal.SIGTERM:
+            raise
+        stop.signum = stop.signum or signal.SIGTERM
+        return False
+    return True
 

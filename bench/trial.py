@@ -26,7 +26,7 @@ from bench.method import COMMON_SAMPLERS, EVAL_SAMPLER, TrialContext
 from bench.numerics import cpu_model, fingerprint
 from bench.overrides import config_hash, resolve_trial, variant_label  # noqa: F401 (config_hash: re-exported)
 from bench.pretrain import build_policy, pretrain
-from bench.progress import Ticker
+from bench.progress import Ticker, note
 from bench.results import trial_id
 from bench.rollout import Counters
 from bench.seeding import derive_seed, seed_everything
@@ -164,7 +164,9 @@ def _run(spec: TrialSpec, t0: float):
                                                  {"suite": spec.suite, "task": spec.task, "seed": spec.seed,
                                                   "pretrain": pre_info})
     ckpt = checkpoint_path(spec, chash)
-    saved = load_checkpoint(ckpt, method, ctx) if ckpt else None
+    saved, discarded = load_checkpoint(ckpt, method, ctx) if ckpt else (None, None)
+    if discarded:
+        note(f"{spec.label}: its checkpoint was discarded: {discarded}")
     resume_exact = True
     if saved is None:
         evaluate_now(0, {})
@@ -214,7 +216,7 @@ def _run(spec: TrialSpec, t0: float):
         r["pretrain_s"] = records[0]["pretrain_s"]
     meta = {"config_hash": chash, "config": asdict(cfg), "policy_settings": settings.as_key(method.policy_family),
             "pretrain": pre_info, "eval_rule": suite.eval_rule, "budget_spec": asdict(budget),
-            "resume_exact": resume_exact, **files}
+            "resume_exact": resume_exact, **({"checkpoint_discarded": discarded} if discarded else {}), **files}
     return records, meta, (None if saved is None else saved["counters"]["env_steps"]), curve
 
 

@@ -12,6 +12,7 @@ import numpy as np
 import torch
 
 from bench.errors import UserError
+from bench.names import safe_name
 
 CAMERAS = ("frontview", "agentview", "track")  # preferred camera names, else camera 0 / free camera
 SIZE = (240, 320)  # height, width
@@ -96,7 +97,7 @@ def record(policy, suite, task: str, state_ids: np.ndarray, out_dir: Path, seed:
                 if res.terminated[0] or res.truncated[0] or (end_on_success and res.success[0]):
                     break
                 obs = res.obs
-            path = out_dir / f"{suite.name}_{task}_episode{k}.mp4"
+            path = out_dir / f"{safe_name(f'{suite.name}_{task}_episode{k}')}.mp4"
             write_mp4(frames, path)
             paths.append((path, len(frames)))
     finally:

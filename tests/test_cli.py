@@ -410,8 +410,36 @@ def test_merge_adds_other_directories_trials_and_refuses_conflicting_rows(capfd,
     assert rc == 0 and "merged 0 new" in out
     bad = pd.read_parquet(a / RESULTS_FILE)
     bad.loc[bad.index[-1], "normalized_score"] += 1.0
+    bad.attrs = {}  # as another tool writes it, without a checksum (a stale one reads as corrupt)
     bad.to_parquet(a / RESULTS_FILE, index=False)
     before = (into / RESULTS_FILE).read_bytes()
     rc, _, err = cli(capfd, "merge", "--results", a, "--into", into)
     assert_user_error(rc, err, "different rows")
     assert (into / RESULTS_FILE).read_bytes() == before
+
+
+def test_unusable_cache_ray_address_and_memory_are_refused_before_anything_is_created(capfd, tmp_path, monkeypatch):
+    """Each one line, exit 2, with no results directory created."""
+    blocker = tmp_path / "cache-file"
+    blocker.write_text("not a directory")
+    monkeypatch.setenv("DIFFRL_BENCH_CACHE", str(blocker / "sub"))
+    rc, _, err = cli(capfd, "run", *BASE, "--results", tmp_path / "r1")
+    assert_user_error(rc, err, "cache directory", "is a file, not a directory", "DIFFRL_BENCH_CACHE")
+    monkeypatch.setenv("DIFFRL_BENCH_CACHE", str(tmp_path / "cache"))
+    rc, _, err = cli(capfd, "run", *_with(scheduler="ray"), "--ray-address", "127.0.0.1:1", "--results",
+                     tmp_path / "r2")
+    assert_user_error(rc, err, "cannot reach Ray cluster")
+    rc, _, err = cli(capfd, "run", *BASE, "--memory-per-trial", "50", "--results", tmp_path / "r3")
+    assert_user_error(rc, err, "at least 512 MB", "imports")
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith("r")] and not (tmp_path / "cache").exists()
+
+
+def test_report_and_merge_onto_a_file_are_one_line(capfd, tmp_path):
+    src = Path(__file__).parents[1] / "results/reference-fpo-quick"
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    rc, _, err = cli(capfd, "report", "--results", src, "--out", blocker)
+    assert_user_error(rc, err, "--out", "is a file")
+    rc, _, err = cli(capfd, "merge", "--results", src, "--into", blocker / "sub")
+    assert_user_error(rc, err, "--into", "is a file")
+    assert blocker.read_text() == "x"

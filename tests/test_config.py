@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import random
 import subprocess
 import sys
@@ -377,3 +378,41 @@ def test_every_method_default_and_preset_is_inside_its_ranges():
         for m in METHODS.names():
             cls = METHODS.get(m)
             check_ranges(m, resolve_config(cls, suite, resolve_budget(suite, "quick", {}), {}), cls.config_ranges)
+
+
+def _outside(low: float, high: float, open_low: bool, integer: bool) -> list:
+    """Values just outside [low, high] (or (low, high]) of a field's kind."""
+    below = low if open_low else (low - 1 if integer else low - 1e-6 * max(1.0, abs(low)))
+    out = [int(below) if integer else below]
+    if math.isfinite(high):
+        out.append(int(high) + 1 if integer else high * (1 + 1e-6) + 1e-12)
+    return out
+
+
+def test_every_ranged_field_of_every_method_and_policy_refuses_values_outside_its_range():
+    """Generated from the declared ranges and the conventions: each field's value just below its low end
+    and just above its high end is refused by the validator (one line naming the field)."""
+    from dataclasses import fields, replace
+
+    from bench.errors import UserError
+    from bench.pretrain import PolicySettings
+    from bench.ranges import check_ranges, field_range
+    from bench.registry import METHODS
+
+    owners = [(m, METHODS.get(m).Config(), METHODS.get(m).config_ranges) for m in METHODS.names()]
+    settings = PolicySettings()
+    owners += [("policy", getattr(settings, f.name), {}) for f in fields(settings)]
+    checked = 0
+    for owner, cfg, declared in owners:
+        for f in fields(cfg):
+            default = getattr(cfg, f.name)
+            if isinstance(default, bool) or not isinstance(default, int | float):
+                continue
+            rule = field_range(f.name, default, declared)
+            if rule is None:
+                continue
+            for bad in _outside(*rule, integer=isinstance(default, int)):
+                with pytest.raises(UserError, match=f"{f.name}="):
+                    check_ranges(owner, replace(cfg, **{f.name: bad}), declared)
+                checked += 1
+    assert checked > 100, checked

@@ -20,7 +20,7 @@ import torch
 from bench import load_policy
 from bench import results as res
 from bench.cli import main
-from bench.export import content_hash
+from bench.integrity import CHECKSUM_KEY, content_sha256, verified
 from bench.registry import METHODS
 
 
@@ -47,7 +47,7 @@ def test_every_trial_exports_a_content_hashed_policy_named_in_its_rows(sweep):
         for key in ("policy_file", "pretrained_policy_file"):
             path = sweep / meta[key]
             assert path.exists(), key
-            assert path.stem.endswith(content_hash(torch.load(path, weights_only=True))[:12])
+            assert path.stem.endswith(content_sha256(verified(torch.load(path, weights_only=True), path.name))[:12])
         blob = torch.load(sweep / meta["policy_file"], weights_only=True)
         assert blob["provenance"]["trial_id"] == r.trial_id and blob["provenance"]["method"] == r.method
 
@@ -113,11 +113,24 @@ def test_a_damaged_or_tampered_policy_is_one_line_and_exit_2_and_never_unpickled
     first = next(iter(blob["weights"]))
     blob["weights"][first] = blob["weights"][first] + 1e-3
     torch.save(blob, edited)
-    for path, needle in ((truncated, "not a readable exported policy"), (tampered, "not a readable exported policy"),
-                         (tmp_path / "missing.pt", "no policy file"), (edited, "does not match the content hash")):
+    renamed = tmp_path / "policy.pt"  # the hash suffix gone: the checksum inside still catches the change
+    torch.save(blob, renamed)
+    no_sum = {k: v for k, v in blob.items() if k != CHECKSUM_KEY}
+    torch.save(no_sum, edited)  # as if written before checksums, then edited: the name's hash catches it
+    cases = [(truncated, "not a readable exported policy"), (tampered, "not a readable exported policy"),
+             (tmp_path / "missing.pt", "no policy file"), (edited, "content hash in its name"),
+             (renamed, "does not match the checksum written with it")]
+    # edits that keep a valid checksum (recomputed by whoever edited): each is one line, never a traceback
+    intact = verified(torch.load(good, weights_only=True), good.name)
+    for i, change in enumerate([{"family": "gaussian"}, {"raw_spec": {**intact["raw_spec"], "extra": 1}},
+                                {"dims": [1, 2, 3, 4]}, {"provenance": None}]):
+        forged = {**intact, **change}
+        torch.save({**forged, CHECKSUM_KEY: content_sha256(forged)}, tmp_path / f"forged{i}.pt")
+        cases.append((tmp_path / f"forged{i}.pt", "not a valid exported policy"))
+    for path, needle in cases:
         assert main(["eval", "--policy", str(path)]) == 2
         err = capfd.readouterr().err.strip().splitlines()
-        assert len(err) == 1 and needle in err[0], err
+        assert len(err) == 1 and needle in err[0], (path.name, err)
     assert not marker.exists(), "loading a policy must never run code from the file"
 
 

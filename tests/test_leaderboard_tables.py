@@ -86,6 +86,7 @@ def test_compare_results_tells_equal_tables_from_a_changed_score(tmp_path):
     assert same.returncode == 0 and same.stdout.startswith("equal:")
     df = pd.read_parquet(copy / "results.parquet")
     df.loc[df.index[-1], "normalized_score"] += 1e-9
+    df.attrs = {}  # written as another tool would, without a checksum (a stale one would read as corrupt)
     df.to_parquet(copy / "results.parquet")
     diff = subprocess.run(script, capture_output=True, text=True, cwd=root)
     assert diff.returncode == 1 and diff.stdout.startswith("different:")

@@ -221,7 +221,8 @@ def test_a_full_disk_stops_the_sweep_with_one_line_and_loses_nothing(reference, 
     errors = [line for line in capfd.readouterr().err.splitlines() if line.startswith("bench: error:")]
     assert rc == 1 and len(errors) == 1 and "no space left writing" in errors[0] and "rerun" in errors[0]
     assert res.load(results)["trial_id"].nunique() == 1
-    assert sorted(p.name for p in results.iterdir() if p.is_file()) == [".lock", CURVES_FILE, res.RESULTS_FILE]
+    assert sorted(p.name for p in results.iterdir() if p.is_file()) == [  # the curves' earlier generation kept
+        ".lock", CURVES_FILE, CURVES_FILE + ".prev", res.RESULTS_FILE]
     monkeypatch.undo()
     assert main(SWEEP + ["--results", str(results)]) == 0
     pd.testing.assert_frame_equal(_table(results), reference)
@@ -377,3 +378,38 @@ def test_check_passes_a_sound_method_and_suite_and_names_what_a_faulty_method_br
     out = capsys.readouterr().out
     assert "FAILED  smoke trial on toy/" in out and "non-finite" in out.lower()
     assert cli_main(["check", "--method", "no_such_method"]) == 2
+
+
+def test_a_sigterm_while_ray_starts_exits_143_with_the_usual_line_and_leaves_no_process(tmp_path, monkeypatch):
+    """ray.init installs a SIGTERM handler that used to exit the driver with status 15 and no message (and could
+    leave Ray's helpers running): the signal now stops the sweep as any stop does, before any trial."""
+    import ray
+
+    real_init = ray.init
+
+    def init_then_sigterm(*args, **kwargs):
+        out = real_init(*args, **kwargs)  # Ray's own handler is in place now
+        os.kill(os.getpid(), signal.SIGTERM)
+        time.sleep(0.5)
+        return out
+
+    monkeypatch.setattr(ray, "init", init_then_sigterm)
+    grid = build_grid("toy", ["bandit"], ["gaussian_ppo"], 1, "smoke", {})
+    summary = run_sweep(grid, tmp_path, "ray", workers=1, log=lambda s: None)
+    assert summary.stopped_by == signal.SIGTERM and summary.ran == 0 and summary.not_run == 1, summary
+    assert not (tmp_path / res.RESULTS_FILE).exists() and not ray.is_initialized()
+
+
+def test_a_stop_while_rows_are_written_counts_only_what_is_on_disk(tmp_path, monkeypatch):
+    """A second Ctrl-C as a trial's curves are written (the first already asked to stop) used to print '1 trials
+    finished ... and saved' with no results table on disk."""
+    import bench.scheduler as sched
+
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(sched, "write_curves", interrupted)
+    grid = build_grid("toy", ["bandit"], ["gaussian_ppo"], 1, "smoke", {})
+    summary = run_sweep(grid, tmp_path, "serial", log=lambda s: None)
+    assert summary.stopped_by == signal.SIGINT and summary.ran == 0 and summary.not_run == 1, summary
+    assert not (tmp_path / res.RESULTS_FILE).exists()
