@@ -151,6 +151,10 @@ def check_schema(df: pd.DataFrame, path: Path) -> None:
     missing = [c for c in KEY + ["trial_id", "status", "eval_index", "normalized_score"] if c not in df]
     if missing:
         raise UserError(f"{path} is not a results table: it lacks column(s) {', '.join(missing)}")
+    extra = [c for c in df.columns if c not in COLUMNS]
+    if extra:
+        raise UserError(f"{path} has column(s) no results table of this bench has: {', '.join(map(str, extra))}; "
+                        "the table is damaged or was written by another tool")
     for col, kind in SCHEMA_CHECKS.items():
         ok = (pd.api.types.is_integer_dtype(df[col]) if kind == "integer" else
               df[col].map(lambda v: isinstance(v, str)).all())

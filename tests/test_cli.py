@@ -443,3 +443,17 @@ def test_report_and_merge_onto_a_file_are_one_line(capfd, tmp_path):
     rc, _, err = cli(capfd, "merge", "--results", src, "--into", blocker / "sub")
     assert_user_error(rc, err, "--into", "is a file")
     assert blocker.read_text() == "x"
+
+
+def test_a_full_disk_under_the_report_is_one_line(capfd, tmp_path, monkeypatch):
+    import errno
+
+    from bench import report
+
+    def full(*args, **kwargs):
+        raise OSError(errno.ENOSPC, "No space left on device", str(tmp_path / "out" / "aggregates.csv"))
+
+    monkeypatch.setattr(report, "write_numbers", full)
+    rc, _, err = cli(capfd, "report", "--results", Path(__file__).parents[1] / "results/reference-fpo-quick",
+                     "--out", tmp_path / "out", "--reps", "20")
+    assert_user_error(rc, err, "cannot write the report", "No space left on device", "aggregates.csv")

@@ -102,6 +102,9 @@ def test_tables_out_of_range_or_of_the_wrong_kind_are_refused(tmp_path, bad, mat
     res.write(tmp_path, _table().drop(columns=["trial_id"]))
     with pytest.raises(UserError, match="lacks column"):
         res.load(tmp_path)
+    res.write(tmp_path, _table().assign(surprise=1))
+    with pytest.raises(UserError, match="surprise"):
+        res.load(tmp_path)
 
 
 def test_no_bit_flip_in_a_tensor_file_loads_with_changed_values(tmp_path):
