@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
+import functools
 import hashlib
 import json
 import types
@@ -120,10 +121,15 @@ def parse_sets(items: list[str]) -> dict[str, str]:
     return out
 
 
+@functools.cache
+def _type_hints(cls: type) -> dict[str, Any]:
+    return typing.get_type_hints(cls)  # evaluating a dataclass's annotations costs ~1 ms: once per class
+
+
 def apply_overrides(cfg: Any, overrides: dict[str, Any], strict: bool = True, prefix: str = "") -> Any:
     """Return a copy of dataclass `cfg` with fields replaced. String values are converted to the
     field's declared type; other values must already have it. Unknown keys fail when `strict`."""
-    hints = typing.get_type_hints(type(cfg))
+    hints = _type_hints(type(cfg))
     names = {f.name for f in fields(cfg)}
     changes = {}
     for key, value in overrides.items():

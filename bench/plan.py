@@ -10,7 +10,7 @@ from pathlib import Path
 from typing import Any
 
 from bench.overrides import resolve_trial, variant_label
-from bench.trial import TrialSpec, next_eval_after
+from bench.trial import TrialSpec
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -18,15 +18,16 @@ REPO = Path(__file__).resolve().parent.parent
 def schedule(env_steps: int, per_iteration: int, eval_every: int) -> tuple[int, int]:
     """-> (iterations, evaluation points incl. env step 0) of a trial whose iterations each collect
     `per_iteration` env steps (the last one shortened to the budget), evaluated after the iteration
-    that crosses each multiple of eval_every and at the end."""
+    that crosses each multiple of eval_every and at the end. Closed form (a budget of 10^10 env steps answers at
+    once): iteration k evaluates when its cumulative steps cross a multiple of eval_every; with M multiples
+    within the budget, the iterations crossing them are ceil(m eval_every / per_iteration), all distinct when
+    eval_every >= per_iteration, every iteration up to the M-th crossing otherwise (an iteration spans more
+    than eval_every steps); the last iteration evaluates too."""
     iterations = max(1, math.ceil(env_steps / per_iteration))
-    points, steps, next_eval = 1, 0, eval_every
-    for _ in range(iterations):
-        steps = min(steps + per_iteration, env_steps)
-        if steps >= next_eval or steps >= env_steps:
-            points += 1
-            next_eval = next_eval_after(steps, next_eval, eval_every)
-    return iterations, points
+    multiples = env_steps // eval_every
+    last = -(-multiples * eval_every // per_iteration)  # the iteration that crosses the last multiple
+    crossings = multiples if eval_every >= per_iteration else last
+    return iterations, 1 + crossings + (0 if multiples and last == iterations else 1)
 
 
 def trial_plan(spec: TrialSpec) -> dict[str, Any]:

@@ -62,11 +62,14 @@ def load(results_dir: Path) -> pd.DataFrame:
     if not path.exists():
         return pd.DataFrame(columns=COLUMNS)
     df = read_checked(path)
-    check_schema(df, path)
-    versions = set(df["schema_version"].dropna().astype(int)) if "schema_version" in df else {None}
+    try:
+        versions = set(df["schema_version"].dropna().astype(int)) if "schema_version" in df else {None}
+    except (TypeError, ValueError):
+        versions = {"unreadable"}
     if versions - {RESULTS_SCHEMA_VERSION}:
         raise UserError(f"{path} has results schema version {sorted(versions, key=str)}; this bench reads version "
                         f"{RESULTS_SCHEMA_VERSION}: use a new --results directory")
+    check_schema(df, path)  # after the version: another version's table has other columns
     return df.reindex(columns=COLUMNS) if set(ADDED_COLUMNS) - set(df.columns) else df
 
 

@@ -168,7 +168,8 @@ def test_an_edited_model_hub_folder_is_one_line_and_exit_2(sweep, tmp_path, capf
     broken = tmp_path / "broken"
     shutil.copytree(good, broken)
     (broken / "model.safetensors").write_bytes(b"not safetensors")
-    for path, needle in ((edited, "does not match the content hash"), (broken, "not a readable exported policy")):
+    cases = ((edited, "does not match the checksum written with it"), (broken, "not a readable exported policy"))
+    for path, needle in cases:
         assert main(["eval", "--policy", str(path)]) == 2
         err = capfd.readouterr().err.strip().splitlines()
         assert len(err) == 1 and needle in err[0], err

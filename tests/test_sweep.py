@@ -237,3 +237,31 @@ def test_the_dry_run_estimate_of_a_smoke_trial_is_within_2x_of_its_time(tmp_path
     took = df[(df.seed == 1)].sort_values("eval_index")["wall_s"].iloc[-1] - \
         df[(df.seed == 1)]["pretrain_s"].fillna(0).iloc[0]
     assert took / 2 <= est[1] <= took * 2, (est[1], took)
+
+
+def _schedule_by_steps(env_steps: int, per_iteration: int, eval_every: int) -> tuple[int, int]:
+    """The trial loop's own rule, step by step: evaluate after the iteration that crosses next_eval, and at the end."""
+    from bench.trial import next_eval_after
+
+    iterations = max(1, -(-env_steps // per_iteration))
+    points, steps, next_eval = 1, 0, eval_every
+    for _ in range(iterations):
+        steps = min(steps + per_iteration, env_steps)
+        if steps >= next_eval or steps >= env_steps:
+            points += 1
+            next_eval = next_eval_after(steps, next_eval, eval_every)
+    return iterations, points
+
+
+@pytest.mark.fast
+def test_the_closed_form_schedule_is_the_trial_loops_and_answers_at_once():
+    import random
+
+    from bench.plan import schedule
+
+    rng = random.Random(0)
+    cases = [(1536, 128, 768), (80_000, 512, 40_000), (200_000, 1024, 40_000), (100, 7, 1), (5, 10, 3), (10, 10, 10)]
+    cases += [(rng.randint(1, 50_000), rng.randint(1, 3_000), rng.randint(1, 20_000)) for _ in range(3_000)]
+    for c in cases:
+        assert schedule(*c) == _schedule_by_steps(*c), c
+    assert schedule(10**10, 16, 200_000) == (625_000_000, 50_001)  # step by step, this would not end
