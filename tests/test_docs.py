@@ -210,3 +210,17 @@ def test_sac_vs_sb3_note_is_generated_from_its_runs_and_its_reading_quotes_them(
     for run in data["runs"]:
         final[run["impl"]].append(run["rows"][-1]["return_mean"])
     assert f"{np.mean(final['ours']):.0f} vs {np.mean(final['sb3']):.0f}" in reading
+
+
+def test_every_test_the_reliability_page_names_exists():
+    text = (ROOT / "docs/reference/reliability.md").read_text()
+    rows = [line for line in text.splitlines() if line.startswith("| ") and "::" in line]
+    named = []
+    for row in rows:
+        current = None
+        for file, name in re.findall(r"`(test_\w+\.py)?::(\w+)`", row):
+            current = file or current
+            named.append((current, name))
+    assert len(named) >= 20
+    missing = [f"{f}::{n}" for f, n in named if f"def {n}(" not in (ROOT / "tests" / f).read_text()]
+    assert not missing, missing
