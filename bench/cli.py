@@ -458,5 +458,18 @@ def main(argv: list[str] | None = None) -> int:
         return 141
 
 
+def entry() -> None:
+    """The `bench` console script: main's status as the exit status. A sweep stopped by a signal (130, 143) ends
+    with os._exit once its output is flushed: Ray's native signal handlers, installed when Ray started, can abort
+    the interpreter's teardown after a SIGTERM (status -6 instead of 143). By then every row is on disk and Ray
+    is shut down."""
+    rc = main()
+    if rc in (130, 143):
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(rc)
+    sys.exit(rc)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    entry()

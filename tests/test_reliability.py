@@ -380,24 +380,37 @@ def test_check_passes_a_sound_method_and_suite_and_names_what_a_faulty_method_br
     assert cli_main(["check", "--method", "no_such_method"]) == 2
 
 
-def test_a_sigterm_while_ray_starts_exits_143_with_the_usual_line_and_leaves_no_process(tmp_path, monkeypatch):
-    """ray.init installs a SIGTERM handler that used to exit the driver with status 15 and no message (and could
-    leave Ray's helpers running): the signal now stops the sweep as any stop does, before any trial."""
-    import ray
+SIGTERM_AFTER_RAY_INIT = """
+import os, signal, sys, time
+import bench
+import ray
+real_init = ray.init
+def init_then_sigterm(*args, **kwargs):
+    out = real_init(*args, **kwargs)  # Ray's own SIGTERM handler is in place now
+    os.kill(os.getpid(), signal.SIGTERM)
+    time.sleep(0.5)
+    return out
+ray.init = init_then_sigterm
+from bench.cli import entry
+entry()  # as the console script does
+"""
 
-    real_init = ray.init
 
-    def init_then_sigterm(*args, **kwargs):
-        out = real_init(*args, **kwargs)  # Ray's own handler is in place now
-        os.kill(os.getpid(), signal.SIGTERM)
+def test_a_sigterm_while_ray_starts_exits_143_with_the_usual_line_and_leaves_no_process(tmp_path):
+    """ray.init installs a SIGTERM handler that used to exit the driver with status 15 and no message: the signal
+    now stops the sweep as any stop does, before any trial, and Ray's processes go with it. (In a process of its
+    own: after a SIGTERM, Ray's native signal handler leaves the process to abort later.)"""
+    results, cache = tmp_path / "results", tmp_path / "cache"
+    ray_sweep = [a for a in SWEEP if a not in ("--scheduler", "serial")] + ["--workers", "1"]
+    proc = subprocess.run([sys.executable, "-c", SIGTERM_AFTER_RAY_INIT, *ray_sweep, "--results", str(results)],
+                          env=_env(cache), cwd=REPO, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 143, (proc.stdout, proc.stderr)
+    assert "stopped by SIGTERM: 0 trials finished" in proc.stdout and "rerun the same command" in proc.stdout
+    assert "Traceback" not in proc.stderr and not (results / res.RESULTS_FILE).exists()
+    deadline = time.time() + 20
+    while _processes_with_env(str(cache)) and time.time() < deadline:
         time.sleep(0.5)
-        return out
-
-    monkeypatch.setattr(ray, "init", init_then_sigterm)
-    grid = build_grid("toy", ["bandit"], ["gaussian_ppo"], 1, "smoke", {})
-    summary = run_sweep(grid, tmp_path, "ray", workers=1, log=lambda s: None)
-    assert summary.stopped_by == signal.SIGTERM and summary.ran == 0 and summary.not_run == 1, summary
-    assert not (tmp_path / res.RESULTS_FILE).exists() and not ray.is_initialized()
+    assert not _processes_with_env(str(cache)), "processes of the stopped sweep are still running"
 
 
 def test_a_stop_while_rows_are_written_counts_only_what_is_on_disk(tmp_path, monkeypatch):
