@@ -235,13 +235,6 @@ def cmd_run(args) -> int:
         print(to_json(out) if args.json else format_plan(out))
         return 0
     suite.check_available()
-    from bench.data import check_cache_dir
-
-    check_cache_dir()  # before the results directory is created
-    if args.scheduler == "ray" and args.ray_address:
-        from bench.scheduler import probe_address
-
-        probe_address(args.ray_address)
     if args.gpus_per_trial > 0 and (args.scheduler == "serial" or not args.ray_address):  # this machine's GPUs
         import torch
 

@@ -48,6 +48,12 @@ class Pair:
     seeds_needed: int | None  # per task, to detect the observed mean difference at POWER
     verdict: str
 
+    @property
+    def winner(self) -> str | None:
+        """The method the verdict puts ahead, or None (similar, unresolved)."""
+        return {f"{self.method} > {self.versus}": self.method, f"{self.versus} > {self.method}": self.versus}.get(
+            self.verdict)
+
 
 def score_se(rows: pd.DataFrame) -> pd.Series:
     """Evaluation rows -> the standard error of each row's normalized score.
@@ -96,7 +102,7 @@ def compare(matrices: dict[str, np.ndarray], seeds: dict[str, list[int]], alpha:
     n_tasks = next(iter(matrices.values())).shape[1] if matrices else 1
     out = []
     for (a, b, d, m, lo, hi, p, pt), ph, th in zip(raw, p_holm, t_holm):
-        sd = float(np.std(d, ddof=1))
+        sd = paired.sample_sd(d)
         need = paired.units_needed(m, sd, strict)
         if ph < alpha:
             verdict = f"{a} > {b}" if m > 0 else f"{b} > {a}"
@@ -114,10 +120,8 @@ def ranks(names: list[str], pairs: list[Pair]) -> dict[str, str]:
     """Rank = 1 + the number of methods a verdict puts ahead; '=k' where ranks are shared."""
     ahead = {m: 0 for m in names}
     for p in pairs:
-        if p.verdict == f"{p.method} > {p.versus}":
-            ahead[p.versus] += 1
-        elif p.verdict == f"{p.versus} > {p.method}":
-            ahead[p.method] += 1
+        if p.winner is not None:
+            ahead[p.versus if p.winner == p.method else p.method] += 1
     r = {m: 1 + k for m, k in ahead.items()}
     counts = list(r.values())
     return {m: (f"={k}" if counts.count(k) > 1 else str(k)) for m, k in r.items()}

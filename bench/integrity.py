@@ -76,7 +76,8 @@ def has_checksum(path: Path) -> bool:
     try:
         import pyarrow.parquet as pq
 
-        return b"PANDAS_ATTRS" in (pq.read_schema(path).metadata or {})
+        attrs = (pq.read_schema(path).metadata or {}).get(b"PANDAS_ATTRS")
+        return attrs is not None and "sha256" in json.loads(attrs)
     except Exception:
         return False
 

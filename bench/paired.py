@@ -38,7 +38,8 @@ def differences(x: np.ndarray, x_seeds: list[int], y: np.ndarray, y_seeds: list[
     return (np.asarray(x, dtype=np.float64)[ix] - np.asarray(y, dtype=np.float64)[iy]).ravel()
 
 
-def _sd(d: np.ndarray) -> float:
+def sample_sd(d: np.ndarray) -> float:
+    """d (n,) -> the sample standard deviation (ddof 1); nan below 2 units."""
     return float(np.std(d, ddof=1)) if len(d) > 1 else math.nan
 
 
@@ -48,7 +49,7 @@ def paired_t(d: np.ndarray, level: float = LEVEL) -> tuple[float, float, float, 
     n = len(d)
     if n < 2:
         return (float(d.mean()) if n else math.nan), math.nan, math.nan, math.nan
-    m, sd = float(d.mean()), _sd(d)
+    m, sd = float(d.mean()), sample_sd(d)
     if sd == 0.0:
         return m, m, m, (1.0 if m == 0.0 else 0.0)
     half = float(sps.t.ppf(0.5 + level / 2, n - 1)) * sd / math.sqrt(n)
@@ -62,7 +63,7 @@ def tost(d: np.ndarray, margin: float = MARGIN) -> float:
     n = len(d)
     if n < 2:
         return math.nan
-    m, sd = float(d.mean()), _sd(d)
+    m, sd = float(d.mean()), sample_sd(d)
     if sd == 0.0:
         return 0.0 if abs(m) < margin else 1.0
     se = sd / math.sqrt(n)

@@ -24,6 +24,7 @@ import pandas as pd
 from bench import analysis, report_screen, stats
 from bench import results as res
 from bench.analysis import Analysis, GroupResult
+from bench.comparisons import power_sentence
 from bench.errors import UserError
 from bench.names import safe_name
 from bench.paired import ALPHA, MARGIN, POWER
@@ -236,7 +237,7 @@ def _sections(df: pd.DataFrame, result: Analysis, figs: list[dict[str, tuple[byt
                     ("table", _records_table(g.dropped, ["task", "method", "seed", "reason"]), f"drop{i}")]
         out += [("h3", "Paired comparisons"), ("p", report_screen.paired_rules(result.margin)),
                 ("p", report_screen.verdict_sentence(r, result.margin)),
-                ("p", report_screen.power_sentence(r.power, len(g.tasks))),
+                ("p", power_sentence(r.power, len(g.tasks))),
                 ("table", report_screen.paired_table(r, result.margin), f"pair{i}")]
         if r.collapsed:
             out += [("h3", "Did not learn here"), ("table", report_screen.collapsed_table(r), f"fell{i}")]

@@ -59,7 +59,7 @@ def verdict_sentence(r: GroupResult, margin: float) -> str:
     """The group's resolved verdicts in one sentence, then how many pairs stay unresolved."""
     if not r.pairs:
         return "No paired verdict: fewer than two methods with two or more runs per task."
-    ahead = [p.verdict for p in r.pairs if ">" in p.verdict]
+    ahead = [p.verdict for p in r.pairs if p.winner is not None]
     similar = [f"{p.method} ~ {p.versus}" for p in r.pairs if p.verdict.startswith("similar")]
     open_ = sum(p.verdict == "unresolved" for p in r.pairs)
     parts = [f"ahead: {', '.join(ahead)}" if ahead else "no method is ahead of another",

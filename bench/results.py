@@ -160,7 +160,7 @@ def check_schema(df: pd.DataFrame, path: Path) -> None:
                         "the table is damaged or was written by another tool")
     for col, kind in SCHEMA_CHECKS.items():
         ok = (pd.api.types.is_integer_dtype(df[col]) if kind == "integer" else
-              df[col].map(lambda v: isinstance(v, str)).all())
+              pd.api.types.infer_dtype(df[col], skipna=False) in ("string", "empty"))
         if not ok:
             raise UserError(f"{path}: column {col} must hold {kind}s; the table is damaged or was edited by hand")
     score = pd.to_numeric(df["normalized_score"], errors="coerce")

@@ -20,6 +20,7 @@ from typing import Any
 from bench import results as res
 from bench.checkpoint import checkpoint_path
 from bench.curves import curves_frame, load_curves, merge_curves, write_curves
+from bench.data import check_cache_dir
 from bench.errors import UserError
 from bench.overrides import config_hash, validate_spec
 from bench.spec import SweepSummary, TrialResult, TrialSpec
@@ -156,6 +157,9 @@ class Progress:
 def run_sweep(grid: list[TrialSpec], results_dir: Path, scheduler: str = "ray", workers: int | None = None,
               ray_address: str | None = None, gpus_per_trial: float = 0.0, log=print) -> SweepSummary:
     results_dir = Path(results_dir).resolve()
+    check_cache_dir()  # these before the results directory is created
+    if scheduler == "ray" and ray_address:
+        probe_address(ray_address)
     res.check_writable(results_dir)
     with res.ResultsLock(results_dir):
         table, curves = res.load(results_dir), load_curves(results_dir)
@@ -375,8 +379,7 @@ def _init_ray(ray, address: str | None, workers: int | None, stop: StopRequest) 
     # workers' output reaches the driver: their progress lines (experts, demos, pretraining)
     kwargs = {"include_dashboard": False, "log_to_driver": True, "configure_logging": False}
     try:
-        if address:
-            probe_address(address)
+        if address:  # run_sweep probed it
             try:
                 ray.init(address=address, **kwargs)
             except Exception as exc:

@@ -11,7 +11,7 @@ import json
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
-from bench.integrity import CHECKSUM_KEY, PREVIOUS, has_checksum, load_tensors, read_table
+from bench.integrity import CHECKSUM_KEY, PREVIOUS, ChecksumError, has_checksum, read_table, verified
 
 OK, UNCHECKED, CORRUPT = "ok", "unchecked", "CORRUPT"
 Finding = tuple[str, str, str]  # (path, status, detail)
@@ -31,11 +31,13 @@ def _tensors(path: Path) -> Finding:
     import torch
 
     try:
-        raw = torch.load(path, weights_only=True, map_location="cpu")
-        load_tensors(path)
+        raw = torch.load(path, weights_only=True, map_location="cpu")  # read once, checked as load_tensors does
+        if not isinstance(raw, dict):
+            raise ChecksumError(f"{path.name}: not a checksummed tensor file")
+        verified(raw, path.name)
     except Exception as exc:
         return str(path), CORRUPT, str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-    return str(path), (OK if isinstance(raw, dict) and CHECKSUM_KEY in raw else UNCHECKED), ""
+    return str(path), (OK if CHECKSUM_KEY in raw else UNCHECKED), ""
 
 
 def _export(path: Path) -> Finding:
