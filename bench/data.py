@@ -28,6 +28,7 @@ class Episode:
     rewards: np.ndarray  # (T,)
     terminated: bool
     success: bool
+    final_observation: np.ndarray | None = None  # (obs_dim,): the observation after the last action
 
     def __len__(self) -> int:
         return len(self.actions)
@@ -49,7 +50,7 @@ def noisy_expert_episode(obs: np.ndarray, step: Callable, expert_action: Callabl
             first = t
         if first is not None and t >= first + success_tail:
             break
-    return Episode(np.array(O), np.array(A), np.array(R), False, first is not None)
+    return Episode(np.array(O), np.array(A), np.array(R), False, first is not None, np.array(obs))
 
 
 def worse_operator(share: float, shortfall: float, aim: str) -> dict:
@@ -124,8 +125,10 @@ def save_episodes(path: Path, episodes: list[Episode], provenance: dict) -> None
     path.parent.mkdir(parents=True, exist_ok=True)
     lengths = np.array([len(e) for e in episodes], dtype=np.int64)
     tmp = path.with_suffix(".tmp.npz")
+    finals = [e.final_observation for e in episodes]
     np.savez(
         tmp,
+        **({} if any(f is None for f in finals) else {"final_observations": np.stack(finals)}),
         observations=np.concatenate([e.observations for e in episodes]),
         actions=np.concatenate([e.actions for e in episodes]),
         rewards=np.concatenate([e.rewards for e in episodes]),
@@ -147,9 +150,10 @@ def load_episodes(path: Path) -> list[Episode]:
     with np.load(path) as z:
         ends = np.cumsum(z["lengths"])
         starts = ends - z["lengths"]
+        finals = z["final_observations"] if "final_observations" in z else [None] * len(ends)
         return [
-            Episode(z["observations"][s:e], z["actions"][s:e], z["rewards"][s:e], bool(t), bool(ok))
-            for s, e, t, ok in zip(starts, ends, z["terminated"], z["success"])
+            Episode(z["observations"][s:e], z["actions"][s:e], z["rewards"][s:e], bool(t), bool(ok), final)
+            for s, e, t, ok, final in zip(starts, ends, z["terminated"], z["success"], finals)
         ]
 
 

@@ -58,6 +58,7 @@ class TrialContext:
     collectors: list[StepCollector] = field(default_factory=list)
     pretrain_seed: int = 0  # the seed behaviour cloning split and fitted the demos with
     pretrain_holdout: float = 0.1  # fraction of demo episodes behaviour cloning held out
+    pretrain_config: Any = None  # behaviour cloning's PretrainConfig (its demonstrations' source among them)
 
     def step_collector(self) -> StepCollector:
         """A continuing-rollout collector over the training env; its collections stop at the budget."""

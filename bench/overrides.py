@@ -177,3 +177,7 @@ def validate_spec(spec: TrialSpec) -> None:
             raise UserError(f"--set policy.precision=bf16 runs slower than fp32 here: {why}; use fp32 on this machine")
     if method_cls.needs_group_resets and not suite.supports_group_resets:
         raise UserError(f"method {spec.method!r} needs identical-state group resets, which suite {spec.suite!r} lacks")
+    if settings.pretrain.demos:
+        from bench.pretrain import check_demo_file
+
+        check_demo_file(suite, spec.task, settings.pretrain)

@@ -42,8 +42,21 @@ def trial_plan(spec: TrialSpec) -> dict[str, Any]:
             "iterations_are_lower_bound": method_cls.needs_group_resets,
             "env_steps_per_iteration": per_iteration, "env_steps": budget.env_steps, "eval_every": budget.eval_every,
             "eval_points": points, "eval_episodes": budget.eval_episodes,
-            "demo_episodes": None if p.from_scratch else budget.demo_episodes,
+            "demo_episodes": demo_count(p),
+            **({"demos": p.settings.pretrain.demos} if p.settings.pretrain.demos else {}),
             "bc_steps": None if p.from_scratch else budget.pretrain_steps}
+
+
+def demo_count(p) -> int | None:
+    """The demonstration episodes a trial's behaviour cloning trains on: the budget's, or all of a named
+    file's (None from scratch)."""
+    if p.from_scratch:
+        return None
+    if not p.settings.pretrain.demos:
+        return p.budget.demo_episodes
+    from bench.pretrain import check_demo_file
+
+    return check_demo_file(p.suite, p.spec.task, p.settings.pretrain)
 
 
 @dataclass
@@ -101,7 +114,7 @@ def pending_pretraining(grid: list[TrialSpec], costs: MeasuredCosts) -> list[dic
             continue
         seen.add(key)
         out.append({"suite": spec.suite, "task": spec.task, "seed": spec.seed, "family": family, "cache_key": key,
-                    "demo_episodes": args[6], "bc_steps": args[5], "path": str(path),
+                    "demo_episodes": demo_count(p), "bc_steps": args[5], "path": str(path),
                     "estimated_s": costs.pretrain_s.get((suite.name, family))})
     return out
 

@@ -20,6 +20,7 @@ import torch
 
 from bench.config import apply_overrides, stable_hash
 from bench.data import Normalizer, cache_dir, chunk_dataset, demo_quality, load_episodes, load_or_build, save_episodes
+from bench.demofiles import DemoSource, check_episodes, identity, parse_source, read_source
 from bench.integrity import load_tensors, save_tensors
 from bench.policies.diffusion import DiffusionConfig, DiffusionPolicy
 from bench.policies.flow import FlowConfig, FlowPolicy
@@ -49,6 +50,10 @@ class PretrainConfig:
     ema_every: int = 10
     ema_start: int = 2_000
     holdout: float = 0.0  # fraction of demo episodes held out (for the held-out loss, and early stopping)
+    # demonstrations from a file instead of the suite's own (bench.demofiles): "" | minari:DIR | robomimic:FILE,
+    # and for robomimic the observation keys concatenated (default: the suite's Suite.robomimic_obs_keys)
+    demos: str = ""
+    demo_obs_keys: tuple[str, ...] = ()
     # Early stopping (off by default): every check_every steps the EMA policy's held-out loss is measured
     # (fixed noise); training stops after `patience` checks without a relative improvement of min_delta,
     # keeping the best EMA weights. pretrain_steps is then the cap.
@@ -94,7 +99,8 @@ class PolicySettings:
 
     # settings added after results were first published: left out of hashes (and metadata) while at
     # their defaults, so existing cache keys, config hashes and reference tables stay valid
-    LATER_DEFAULTS: ClassVar[dict[tuple[str, str], Any]] = {("diffusion", "precision"): "fp32"}
+    LATER_DEFAULTS: ClassVar[dict[tuple[str, str], Any]] = {
+        ("diffusion", "precision"): "fp32", ("pretrain", "demos"): "", ("pretrain", "demo_obs_keys"): ()}
     # parts added with a family that only that family reads: in the key of its own family's policies only
     FAMILY_PARTS: ClassVar[dict[str, str]] = {"flow": "flow"}
 
@@ -105,6 +111,9 @@ class PolicySettings:
         for (part, name), default in self.LATER_DEFAULTS.items():
             if d[part][name] == default:
                 del d[part][name]
+        if self.pretrain.demos:  # a demonstration file is named by its content, not its path
+            d["pretrain"]["demos"] = demo_identity(self.pretrain)
+            d["pretrain"].pop("demo_obs_keys", None)
         for part, owner in self.FAMILY_PARTS.items():
             if family != owner:
                 del d[part]
@@ -136,19 +145,54 @@ def build_policy(family: str, settings: PolicySettings, spec) -> torch.nn.Module
     return FAMILIES[family][1](getattr(settings, family), *dims)
 
 
-def demo_entry(suite, task: str, n_episodes: int) -> tuple[dict, str, Path]:
-    """-> (provenance, content key, cache path) of (suite, task)'s demos; builds nothing."""
-    seed = derive_seed(suite.name, task, "demos")
-    prov = {"suite": suite.name, "task": task, "episodes": n_episodes, "seed": seed, **suite.demo_provenance(task)}
+def demo_source(cfg: PretrainConfig, suite=None, task: str = "") -> DemoSource | None:
+    """The demonstration file `cfg` names (None: the suite's own demonstrations); robomimic's observation
+    keys default to the suite's own for the task."""
+    keys = cfg.demo_obs_keys
+    if not keys and suite is not None and cfg.demos.startswith("robomimic:"):
+        keys = tuple(suite.robomimic_obs_keys(task))
+    return parse_source(cfg.demos, keys)
+
+
+def demo_identity(cfg: PretrainConfig) -> dict:
+    return identity(demo_source(cfg))
+
+
+def demo_entry(suite, task: str, n_episodes: int, cfg: PretrainConfig | None = None) -> tuple[dict, str, Path]:
+    """-> (provenance, content key, cache path) of (suite, task)'s demos; builds nothing. With a file
+    named by `cfg.demos` the demos are all of its episodes, keyed by its content (bench.demofiles)."""
+    src = demo_source(cfg, suite, task) if cfg is not None else None
+    if src is None:
+        seed = derive_seed(suite.name, task, "demos")
+        prov = {"suite": suite.name, "task": task, "episodes": n_episodes, "seed": seed,
+                **suite.demo_provenance(task)}
+    else:
+        prov = {"suite": suite.name, "task": task, "episodes": "all of the file's", **identity(src)}
     key = stable_hash(prov)
     return prov, key, cache_dir() / "demos" / suite.name / task / f"{key}.npz"
+
+
+_CHECKED: dict[tuple, int] = {}
+
+
+def check_demo_file(suite, task: str, cfg: PretrainConfig) -> int:
+    """Read and check the demonstration file `cfg.demos` against (suite, task) before any work (a UserError
+    names what does not fit) -> its number of episodes; once per file content and task in a process."""
+    src = demo_source(cfg, suite, task)
+    key = (suite.name, task, stable_hash(identity(src)))
+    if key not in _CHECKED:
+        episodes = read_source(src)
+        check_episodes(episodes, suite.spec(task).obs_dim, suite.spec(task).act_dim, src.label)
+        _CHECKED[key] = len(episodes)
+    return _CHECKED[key]
 
 
 def pretrained_entry(suite, task: str, spec, family: str, settings: PolicySettings, steps: int, n_demos: int,
                      seed: int, device: str = "cpu") -> tuple[str, Path]:
     """-> (cache key, cache path) of the pretrained policy `pretrain` returns for these arguments;
     builds nothing (`bench run --dry-run` tells cached entries from ones to build)."""
-    key_obj = {"suite": suite.name, "task": task, "demos": demo_entry(suite, task, n_demos)[1], "family": family,
+    key_obj = {"suite": suite.name, "task": task, "demos": demo_entry(suite, task, n_demos, settings.pretrain)[1],
+               "family": family,
                "steps": steps, "seed": seed, "spec": asdict(spec), "settings": settings.as_key(family)}
     if device != "cpu":
         key_obj["device"] = torch.device(device).type
@@ -156,14 +200,20 @@ def pretrained_entry(suite, task: str, spec, family: str, settings: PolicySettin
     return key, cache_dir() / "policies" / suite.name / task / f"{family}-{key}.pt"
 
 
-def get_demos(suite, task: str, n_episodes: int):
-    """Demos for (suite, task), deterministic and shared by every seed and method; cached."""
-    prov, key, path = demo_entry(suite, task, n_episodes)
-    seed = prov["seed"]
+def get_demos(suite, task: str, n_episodes: int, cfg: PretrainConfig | None = None):
+    """Demos for (suite, task), deterministic and shared by every seed and method; cached. `cfg.demos`
+    may name a file whose episodes replace the suite's own (read, checked against the task, cached)."""
+    prov, key, path = demo_entry(suite, task, n_episodes, cfg)
+    src = demo_source(cfg, suite, task) if cfg is not None else None
 
     def build(p):
-        episodes = suite.demos(task, n_episodes, seed)
-        save_episodes(p, episodes, {**prov, "quality": demo_quality(episodes)})
+        if src is None:
+            episodes = suite.demos(task, n_episodes, prov["seed"])
+        else:
+            episodes = read_source(src)
+            check_episodes(episodes, suite.spec(task).obs_dim, suite.spec(task).act_dim, src.label)
+        save_episodes(p, episodes, {**prov, **({"path": str(src.path)} if src else {}),
+                                    "quality": demo_quality(episodes)})
 
     return load_or_build(path, load_episodes, build, f"{suite.name}/{task} demonstrations"), key
 
@@ -174,7 +224,7 @@ def pretrain(suite, task: str, spec, family: str, settings: PolicySettings, step
     building it (0 when it came from the cache). The
     policy's network is fitted on `device`; what is cached and returned lives on the CPU (a GPU-fitted
     policy is cached under its own key: its weights differ from the CPU fit's in the last bits)."""
-    episodes, demo_key = get_demos(suite, task, n_demos)
+    episodes, demo_key = get_demos(suite, task, n_demos, settings.pretrain)
     key, path = pretrained_entry(suite, task, spec, family, settings, steps, n_demos, seed, device)
     policy, normalizer = initial_policy(episodes, spec, family, settings, seed)
 
@@ -216,7 +266,7 @@ def bc_curve(suite, task: str, spec, family: str, settings: PolicySettings, step
     """Behaviour cloning exactly as `pretrain` runs it with these arguments, `score(step, ema weights,
     normalizer)` called every `every` steps; nothing is cached. With the constant learning rate after
     warm-up, the weights at step s are those `pretrain` gives for s steps."""
-    episodes, _ = get_demos(suite, task, n_demos)
+    episodes, _ = get_demos(suite, task, n_demos, settings.pretrain)
     policy, normalizer = initial_policy(episodes, spec, family, settings, seed)
     _fit(policy, normalizer, episodes, spec, settings.pretrain, steps, seed, f"{suite.name}/{task} {family} curve",
          snapshot=lambda step, ema: score(step, ema, normalizer), snapshot_every=every)

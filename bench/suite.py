@@ -299,6 +299,11 @@ class Suite(ABC):
         """What produced the demos (expert, noise); part of the cache key."""
         return {}
 
+    def robomimic_obs_keys(self, task: str) -> tuple[str, ...]:
+        """The robomimic observation keys whose concatenation, in this order, is the task's observation
+        (the default of `--set policy.demo_obs_keys`); () where none map onto it."""
+        return ()
+
     def policy_overrides(self, task: str) -> dict[str, Any]:
         """Suite-wide policy architecture settings (shared by every method, part of the cache key)."""
         return {}

@@ -89,7 +89,7 @@ class DLPO(GroupPGMethod):
         (`bench.pretrain.demo_tensors`, the policy-facing spec: its horizon and observation history):
         obs (N, obs_dim), chunks (N, Ta, Da)."""
         ctx = self.ctx
-        episodes, _ = get_demos(ctx.suite, ctx.task, ctx.budget.demo_episodes)
+        episodes, _ = get_demos(ctx.suite, ctx.task, ctx.budget.demo_episodes, ctx.pretrain_config)
         train, _ = split_demos(episodes, ctx.pretrain_holdout, ctx.pretrain_seed)
         return demo_tensors(train, ctx.policy_spec, ctx.normalizer)
 

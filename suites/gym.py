@@ -99,6 +99,7 @@ def rollout(model, env_id: str, seeds: list[int], rng: np.random.Generator | Non
         traj = [([], [], []) for _ in wave]
         alive = np.ones(len(wave), bool)
         term = np.zeros(len(wave), bool)
+        final = [None] * len(wave)
         while alive.any():
             idx = np.flatnonzero(alive)
             acts = _policy_actions(model, obs[idx], rng)
@@ -107,8 +108,8 @@ def rollout(model, env_id: str, seeds: list[int], rng: np.random.Generator | Non
                 traj[i][0].append(obs[i].copy()), traj[i][1].append(acts[j]), traj[i][2].append(float(r))
                 obs[i] = o2
                 if te or tr:
-                    alive[i], term[i] = False, bool(te)
-        out += [Episode(np.array(o), np.array(a), np.array(r), bool(term[i]), False)
+                    alive[i], term[i], final[i] = False, bool(te), np.array(o2)
+        out += [Episode(np.array(o), np.array(a), np.array(r), bool(term[i]), False, final[i])
                 for i, (o, a, r) in enumerate(traj)]
     for e in envs:
         e.close()

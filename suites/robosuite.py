@@ -59,6 +59,13 @@ GAIN, ROT_GAIN = 20.0, 2.0  # proportional gains: position error (m) -> action, 
 _WALK_INCLUDE, _WALK_EXCLUDE = ("robosuite.", "suites.robosuite"), ("robosuite.utils.binding_utils",)
 
 
+# robomimic's names of the parts of _flat's observation, in its order: robomimic calls object-state
+# "object"; robot0_proprio-state is these robot0_* keys concatenated (robosuite 1.5's order)
+ROBOMIMIC_OBS_KEYS = ("object", "robot0_joint_pos", "robot0_joint_pos_cos", "robot0_joint_pos_sin", "robot0_joint_vel",
+                      "robot0_joint_acc", "robot0_eef_pos", "robot0_eef_quat", "robot0_eef_quat_site",
+                      "robot0_gripper_qpos", "robot0_gripper_qvel")
+
+
 def _flat(obs: dict) -> np.ndarray:
     return np.concatenate([obs["object-state"], obs["robot0_proprio-state"]]).astype(np.float64)
 
@@ -222,6 +229,9 @@ class RobosuiteSuite(Suite):
         return GymChunkVecEnv(envs, self.spec(task), seed, lambda env, s: env.reset_to(s),
                               snapshot_fn=lambda env: env.get_snapshot(),
                               restore_fn=lambda env, snap: env.set_snapshot(snap))
+
+    def robomimic_obs_keys(self, task):
+        return ROBOMIMIC_OBS_KEYS
 
     def demo_provenance(self, task):
         prov = {"expert": "scripted proportional end-effector controller", "gains": [GAIN, ROT_GAIN],

@@ -150,16 +150,19 @@ class ToySuite(Suite):
         traj_o, traj_a, traj_r = [], [], []
         alive, ended = np.ones(n_episodes, bool), np.zeros(n_episodes, int)
         success, term = np.zeros(n_episodes, bool), np.zeros(n_episodes, bool)
+        final = np.zeros_like(obs)
         for t in range(self.SPECS[task].max_episode_steps):
             a = _expert_actions(task, obs, worse, rng)
             res = env.step_chunk(a[:, None])
             traj_o.append(obs), traj_a.append(np.clip(a, -1, 1)), traj_r.append(res.reward)
             done = alive & (res.terminated | res.truncated)
             ended[done], success[done], term[done] = t + 1, res.success[done], res.terminated[done]
+            final[done] = res.final_obs[done]
             alive &= ~done
             obs = res.obs
             if not alive.any():
                 break
+        final[alive] = obs[alive]
         O, A, R = np.stack(traj_o, 1), np.stack(traj_a, 1), np.stack(traj_r, 1)
-        return [Episode(O[i, :ended[i]], A[i, :ended[i]], R[i, :ended[i]], bool(term[i]), bool(success[i]))
+        return [Episode(O[i, :ended[i]], A[i, :ended[i]], R[i, :ended[i]], bool(term[i]), bool(success[i]), final[i])
                 for i in range(n_episodes)]
