@@ -91,10 +91,15 @@ def _parser() -> argparse.ArgumentParser:
     perf.add_argument("--scaleout", action="store_true", help="also: robosuite trials/hour with 1 vs 2 Ray workers")
     perf.add_argument("--report-trials", type=int, default=1000, help="synthetic trials for the report timing")
 
-    dem = sub.add_parser("demos", help="build and cache demonstrations, print their quality")
+    dem = sub.add_parser("demos", help="build and cache demonstrations, print their quality; export them")
     dem.add_argument("--suite", required=True)
     dem.add_argument("--tasks", default=None)
     dem.add_argument("--budget", default="quick")
+    dem.add_argument("--set", action="append", default=[], metavar="policy.demos=minari:DIR",
+                     help="a demonstration file in place of the suite's own (policy.demos, policy.demo_obs_keys)")
+    dem.add_argument("--export", nargs=2, metavar=("FORMAT", "DIR"), default=None,
+                     help="also write them as a dataset under DIR; FORMAT: minari (loads with "
+                          "MINARI_DATASETS_PATH=DIR)")
 
     chk = sub.add_parser("check", help="run the contract checks on a method or a suite (yours or in the tree)")
     what = chk.add_mutually_exclusive_group(required=True)
@@ -242,8 +247,8 @@ def cmd_run(args) -> int:
             raise UserError("--gpus-per-trial > 0 but no CUDA device is available; use --gpus-per-trial 0")
     summary = run_sweep(grid, Path(args.results), args.scheduler, args.workers, args.ray_address,
                         args.gpus_per_trial, log=lambda s: print(s, flush=True))
-    if summary.disk_full:
-        print(f"bench: error: {summary.disk_full}", file=sys.stderr, flush=True)
+    if summary.write_error:
+        print(f"bench: error: {summary.write_error}", file=sys.stderr, flush=True)
         return 1
     if summary.stopped_by:
         name = signal.Signals(summary.stopped_by).name
@@ -323,19 +328,42 @@ def cmd_verify(args) -> int:
 
 
 def cmd_demos(args) -> None:
-    from bench.config import get_budget
-    from bench.data import demo_quality
-    from bench.pretrain import get_demos
+    from bench.config import apply_overrides, get_budget, parse_sets
+    from bench.data import demo_quality, directory_problem
+    from bench.demofiles import write_minari
+    from bench.names import safe_name
+    from bench.pretrain import PretrainConfig, check_demo_file, get_demos
     from bench.registry import SUITES
 
     suite = SUITES.get(args.suite)()
+    sets = parse_sets(args.set)
+    if any(not k.startswith("policy.demo") for k in sets):
+        raise UserError("bench demos --set takes policy.demos and policy.demo_obs_keys only")
+    cfg = apply_overrides(PretrainConfig(), {k.removeprefix("policy."): v for k, v in sets.items()}, prefix="policy.")
+    if args.export:
+        fmt, root = args.export
+        if fmt != "minari":
+            raise UserError(f"bench demos --export {fmt}: the formats are minari")
+        if (problem := directory_problem(Path(root))) is not None:
+            raise UserError(f"bench demos --export minari {root}: {problem}")
     suite.check_available()
     budget = suite.budget(get_budget(args.budget))
-    for task in suite.resolve_tasks(args.tasks):
-        episodes, key = get_demos(suite, task, budget.demo_episodes)
+    tasks = suite.resolve_tasks(args.tasks)
+    for task in tasks:
+        if cfg.demos:
+            check_demo_file(suite, task, cfg)
+    for task in tasks:
+        episodes, key = get_demos(suite, task, budget.demo_episodes, cfg)
         q = demo_quality(episodes)
         print(f"{args.suite}/{task}: {q['episodes']} episodes, {q['transitions']} transitions, "
               f"return {q['return_mean']:.2f}, success {q['success_rate']:.2f} (hash {key})", flush=True)
+        if args.export:
+            dataset_id = f"diffrl-bench/{safe_name(args.suite)}-{safe_name(task)}-{args.budget}-v0"
+            out = write_minari(episodes, Path(root).resolve(), dataset_id,
+                               f"diffrl-bench's {args.suite}/{task} demonstrations ({args.budget} budget, "
+                               f"cache key {key})")
+            print(f"wrote {out} (minari.load_dataset({dataset_id!r}) with MINARI_DATASETS_PATH={Path(root).resolve()})",
+                  flush=True)
 
 
 def cmd_perf(args) -> None:

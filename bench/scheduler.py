@@ -17,6 +17,7 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
+from bench import reaper
 from bench import results as res
 from bench.checkpoint import checkpoint_path
 from bench.curves import curves_frame, load_curves, merge_curves, write_curves
@@ -114,8 +115,9 @@ class StopRequest:
         self._saved.clear()
 
 
-class DiskFull(Exception):
-    """Results could not be written for lack of space: the sweep stops, nothing written is lost."""
+class WriteFailed(Exception):
+    """Results could not be written (no space, a read-only or unwritable directory): the sweep stops,
+    nothing written is lost."""
 
 
 @dataclass
@@ -178,7 +180,7 @@ def run_sweep(grid: list[TrialSpec], results_dir: Path, scheduler: str = "ray", 
         prog = _progress(todo, results_dir, 1 if scheduler == "serial" else (workers or os.cpu_count() or 1))
 
         failed_trials: list[str] = []
-        disk_full = ""
+        write_error = ""
 
         def on_result(result: TrialResult):
             nonlocal table, curves
@@ -193,14 +195,15 @@ def run_sweep(grid: list[TrialSpec], results_dir: Path, scheduler: str = "ray", 
                 write_curves(results_dir, merged_curves)
                 res.write(results_dir, merged)
             except OSError as exc:
-                if exc.errno in (errno.ENOSPC, errno.EDQUOT):
-                    ckpt = checkpoint_path(result.spec, hashes[result.spec])
-                    kept = (f"{result.spec.label} keeps its checkpoint" if ckpt is not None and ckpt.exists()
-                            else f"{result.spec.label} will run again")
-                    raise DiskFull(f"no space left writing {results_dir / res.RESULTS_FILE}: the "
-                                   f"{prog.done + prog.failed} trials finished before are saved, {kept}; free "
-                                   "space and rerun the same command to resume") from None
-                raise
+                full = exc.errno in (errno.ENOSPC, errno.EDQUOT)
+                ckpt = checkpoint_path(result.spec, hashes[result.spec])
+                kept = (f"{result.spec.label} keeps its checkpoint" if ckpt is not None and ckpt.exists()
+                        else f"{result.spec.label} will run again")
+                what = "no space left" if full else f"{exc.strerror or type(exc).__name__} (errno {exc.errno})"
+                raise WriteFailed(f"{what} writing {results_dir / res.RESULTS_FILE}: the {prog.done + prog.failed} "
+                                  f"trials finished before are saved, {kept}; "
+                                  f"{'free space' if full else 'make the directory writable'} and rerun the same "
+                                  "command to resume") from None
             # counted only once its rows are on disk: a stop's line says what is saved
             table, curves = merged, merged_curves
             if not ok:
@@ -236,12 +239,12 @@ def run_sweep(grid: list[TrialSpec], results_dir: Path, scheduler: str = "ray", 
                 _run_ray(todo, rev, workers, ray_address, gpus_per_trial, on_result, prog, stop)
         except KeyboardInterrupt:
             stop.signum = stop.signum or signal.SIGINT
-        except DiskFull as exc:
-            disk_full = str(exc)
+        except WriteFailed as exc:
+            write_error = str(exc)
         finally:
             stop.restore()
         return SweepSummary(len(grid), prog.done + prog.failed, prog.failed, failed_trials, stop.signum,
-                            len(todo) - prog.done - prog.failed, disk_full, start_to_final(table, set(ids.values())))
+                            len(todo) - prog.done - prog.failed, write_error, start_to_final(table, set(ids.values())))
 
 
 def score_change(records: list[dict[str, Any]]) -> str:
@@ -319,6 +322,8 @@ def _run_ray(todo, rev, workers, address, gpus, on_result, prog, stop: StopReque
     except ImportError:
         raise UserError("the ray scheduler needs the 'ray' package; install it or pass --scheduler serial") from None
     started = not ray.is_initialized()
+    # a local instance's processes end with this one even when it is killed (bench.reaper)
+    watchdog = reaper.start() if started and not address else None
     try:
         if started and not _init_ray(ray, address, workers, stop):
             return  # a SIGTERM while Ray started: nothing submitted
@@ -370,6 +375,8 @@ def _run_ray(todo, rev, workers, address, gpus, on_result, prog, stop: StopReque
     finally:
         if started:  # also after an interrupted start: shutdown kills whatever processes this driver started
             ray.shutdown()
+        if watchdog is not None:
+            watchdog.stand_down()
 
 
 def _init_ray(ray, address: str | None, workers: int | None, stop: StopRequest) -> bool:

@@ -74,7 +74,7 @@ class TrialResult:
 @dataclass
 class SweepSummary:
     """What `bench.scheduler.run_sweep` returns. stopped_by: the signal that stopped it (None: it ran to
-    the end); not_run: trials left unfinished by a stop or a full disk; disk_full: that error's line."""
+    the end); not_run: trials left unfinished by a stop or a failed write; write_error: that error's line."""
 
     total: int
     ran: int = 0
@@ -82,5 +82,5 @@ class SweepSummary:
     failed_trials: list[str] = field(default_factory=list)
     stopped_by: int | None = None
     not_run: int = 0
-    disk_full: str = ""
+    write_error: str = ""
     scores: list[str] = field(default_factory=list)  # the closing table's lines (bench.scheduler.start_to_final)

@@ -201,9 +201,18 @@ def test_memory_limit_is_checked_before_anything_runs(tmp_path, capfd):
     assert not (tmp_path / "r" / res.RESULTS_FILE).exists()
 
 
-def test_a_full_disk_stops_the_sweep_with_one_line_and_loses_nothing(reference, tmp_path, capfd, monkeypatch):
-    """The second results write hits ENOSPC: the first trial's rows stay intact, no partial file is
-    left, one error line and exit 1; once there is space, the same command completes the sweep."""
+WRITE_ERRORS = {errno.ENOSPC: ["no space left writing", "free space"],
+                errno.EROFS: ["Read-only file system (errno 30) writing", "make the directory writable"],
+                errno.EACCES: ["Permission denied (errno 13) writing", "make the directory writable"]}
+
+
+@pytest.mark.parametrize("code", list(WRITE_ERRORS), ids=[errno.errorcode[c] for c in WRITE_ERRORS])
+def test_a_failed_write_stops_the_sweep_with_one_line_and_loses_nothing(code, reference, tmp_path, capfd,
+                                                                        monkeypatch):
+    """The second results write hits a full disk, a read-only file system or a refused permission (simulated:
+    as root, a directory's permissions do not stop a write, and a test cannot mount): the first trial's rows
+    stay intact, no partial file is left, one error line and exit 1; once fixed, the same command completes
+    the sweep."""
     from bench.cli import main
 
     real, calls = pd.DataFrame.to_parquet, []
@@ -212,14 +221,15 @@ def test_a_full_disk_stops_the_sweep_with_one_line_and_loses_nothing(reference, 
         calls.append(path)
         if len(calls) == 4:  # each trial writes its curves, then its results: this is the 2nd results write
             Path(path).write_bytes(b"half a table")
-            raise OSError(errno.ENOSPC, "No space left on device")
+            raise OSError(code, os.strerror(code))
         return real(self, path, *args, **kwargs)
 
     results = tmp_path / "results"
     monkeypatch.setattr(pd.DataFrame, "to_parquet", to_parquet)
     rc = main(SWEEP + ["--results", str(results)])
     errors = [line for line in capfd.readouterr().err.splitlines() if line.startswith("bench: error:")]
-    assert rc == 1 and len(errors) == 1 and "no space left writing" in errors[0] and "rerun" in errors[0]
+    assert rc == 1 and len(errors) == 1 and "rerun the same command" in errors[0], errors
+    assert all(needle in errors[0] for needle in WRITE_ERRORS[code]), errors[0]
     assert res.load(results)["trial_id"].nunique() == 1
     assert sorted(p.name for p in results.iterdir() if p.is_file()) == [  # the curves' earlier generation kept
         ".lock", CURVES_FILE, CURVES_FILE + ".prev", res.RESULTS_FILE]
@@ -394,6 +404,41 @@ ray.init = init_then_sigterm
 from bench.cli import entry
 entry()  # as the console script does
 """
+
+
+def _gone_within(needle: str, seconds: float) -> float | None:
+    """Seconds until no process with `needle` in its environment is left, or None past `seconds`."""
+    t0 = time.time()
+    while time.time() - t0 < seconds:
+        if not _processes_with_env(needle):
+            return time.time() - t0
+        time.sleep(0.05)
+    return None
+
+
+def _ray_started(cache: Path) -> bool:
+    """Ray's GCS server of the sweep (the first process ray.init starts) is running."""
+    return bool(_pids_where(lambda d: str(cache).encode() in (d / "environ").read_bytes()
+                            and b"gcs_server" in (d / "cmdline").read_bytes()))
+
+
+@pytest.mark.parametrize("point", ["while Ray starts", "mid-trial"])
+def test_no_ray_process_outlives_a_killed_sweep_by_more_than_a_few_seconds(point, tmp_path):
+    """SIGKILL leaves the driver no chance to shut Ray down: Ray's own fate sharing must end its GCS,
+    raylet and workers (with ray.init's defaults a local instance's processes die with their driver)."""
+    results, cache = tmp_path / "results", tmp_path / "cache"
+    ray_sweep = [a for a in SWEEP if a not in ("--scheduler", "serial")] + ["--workers", "2"]
+    proc = subprocess.Popen(BENCH + ray_sweep + ["--results", str(results)], env=_env(cache), cwd=REPO,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    ready = (lambda: _ray_started(cache)) if point == "while Ray starts" else (
+        lambda: _checkpoint_with_evals(results, 2))
+    assert _wait_for(ready, proc), f"the sweep ended before {point}"
+    if point == "mid-trial":
+        assert len(set(_processes_with_env(str(cache))) - {proc.pid}) >= 3, "Ray's GCS, raylet and workers"
+    proc.send_signal(signal.SIGKILL)
+    proc.wait(timeout=30)
+    took = _gone_within(str(cache), 60)
+    assert took is not None and took < 5, f"processes of the killed sweep outlived it by {took} s"
 
 
 def test_a_sigterm_while_ray_starts_exits_143_with_the_usual_line_and_leaves_no_process(tmp_path):
