@@ -292,7 +292,8 @@ def _fit(policy, normalizer, episodes, spec, cfg: PretrainConfig, steps: int, se
     train_eps, hold_eps = split_demos(episodes, cfg.holdout, seed)
     obs, chunks = demo_tensors(train_eps, spec, normalizer)
     held = demo_tensors(hold_eps, spec, normalizer) if hold_eps else None
-    opt = torch.optim.AdamW(policy.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    # foreach: the same arithmetic as the per-tensor loop, bit for bit, in fewer kernel calls
+    opt = torch.optim.AdamW(policy.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay, foreach=True)
     ema = copy.deepcopy(policy)
     policy.train()
     best = (math.inf, 0, None)  # (held-out loss, step, EMA state)
