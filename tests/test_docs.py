@@ -224,3 +224,11 @@ def test_every_test_the_reliability_page_names_exists():
     assert len(named) >= 20
     missing = [f"{f}::{n}" for f, n in named if f"def {n}(" not in (ROOT / "tests" / f).read_text()]
     assert not missing, missing
+
+
+def test_every_harness_module_is_on_the_architecture_page():
+    """The module map of docs/architecture.md names every file of bench/ (a new module is added there too)."""
+    text = (ROOT / "docs/architecture.md").read_text()
+    modules = sorted(p.name for p in (ROOT / "bench").glob("*.py") if p.name != "__init__.py")
+    missing = [m for m in modules if not re.search(rf"^  {re.escape(m)}\s", text, re.M)]
+    assert len(modules) > 40 and not missing, missing
