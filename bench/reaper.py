@@ -2,7 +2,7 @@
 
 A local Ray instance's processes (GCS server, raylet, workers) descend from the driver. When the driver
 is killed (SIGKILL, a crash), a worker in the middle of a trial runs on until it next talks to its
-raylet: measured here, the last process of a SIGKILLed toy sweep ended 61 s later. `start()` runs this
+raylet: measured here, the last process of a SIGKILLed toy sweep ended up to 61 s later. `start()` runs this
 file as its own small process (its own session, so a terminal's Ctrl-C does not reach it; it imports
 nothing of the harness). It remembers the driver's descendants, refreshed every 0.25 s; when its stdin
 closes without the word "done" (the driver is gone), it sends them SIGTERM, then SIGKILL to any alive
