@@ -232,3 +232,14 @@ def test_every_harness_module_is_on_the_architecture_page():
     modules = sorted(p.name for p in (ROOT / "bench").glob("*.py") if p.name != "__init__.py")
     missing = [m for m in modules if not re.search(rf"^  {re.escape(m)}\s", text, re.M)]
     assert len(modules) > 40 and not missing, missing
+
+
+def test_the_performance_page_quotes_its_latest_bench_perf_run():
+    """docs/notes/performance.md's generated block equals scripts/perf_tables.py's output from the JSON of the
+    `bench perf` run it names (so the page quotes only numbers that run measured)."""
+    spec = importlib.util.spec_from_file_location("perf_tables", ROOT / "scripts/perf_tables.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    text = (ROOT / "docs/notes/performance.md").read_text()
+    source = re.search(r"From `(docs/notes/perf-[\d-]+\.json)`", text).group(1)
+    assert mod.block(ROOT / source) in text
