@@ -370,10 +370,8 @@ def test_signal_stops_the_sweep_and_the_rerun_completes_it(sig, code, reference,
     assert proc.returncode == code, (out, err)
     assert f"stopped by {sig.name}" in out and "rerun the same command to resume" in out
     assert "Traceback" not in err and "SIGTERM received" not in err
-    deadline = time.time() + 20
-    while _processes_with_env(str(cache)) and time.time() < deadline:
-        time.sleep(0.5)
-    assert not _processes_with_env(str(cache)), "processes of the stopped sweep are still running"
+    took = _gone_within(str(cache), 60)
+    assert took is not None and took < 5, f"processes of the stopped sweep outlived it by {took} s"
     rerun = subprocess.run(BENCH + ray_sweep + ["--results", str(results)], env=_env(cache), capture_output=True,
                            text=True, timeout=300, cwd=REPO)
     assert rerun.returncode == 0, rerun.stderr
@@ -452,10 +450,8 @@ def test_a_sigterm_while_ray_starts_exits_143_with_the_usual_line_and_leaves_no_
     assert proc.returncode == 143, (proc.stdout, proc.stderr)
     assert "stopped by SIGTERM: 0 trials finished" in proc.stdout and "rerun the same command" in proc.stdout
     assert "Traceback" not in proc.stderr and not (results / res.RESULTS_FILE).exists()
-    deadline = time.time() + 20
-    while _processes_with_env(str(cache)) and time.time() < deadline:
-        time.sleep(0.5)
-    assert not _processes_with_env(str(cache)), "processes of the stopped sweep are still running"
+    took = _gone_within(str(cache), 60)
+    assert took is not None and took < 5, f"processes of the stopped sweep outlived it by {took} s"
 
 
 def test_a_stop_while_rows_are_written_counts_only_what_is_on_disk(tmp_path, monkeypatch):
