@@ -349,16 +349,19 @@ def cmd_demos(args) -> None:
     suite.check_available()
     budget = suite.budget(get_budget(args.budget))
     tasks = suite.resolve_tasks(args.tasks)
-    for task in tasks:
+    ids = {task: f"diffrl-bench/{safe_name(args.suite)}-{safe_name(task)}-{args.budget}-v0" for task in tasks}
+    for task in tasks:  # everything refused before anything is built or written
         if cfg.demos:
             check_demo_file(suite, task, cfg)
+        if args.export and (Path(root) / ids[task]).exists():
+            raise UserError(f"{Path(root) / ids[task]} exists; remove it or export to another directory")
     for task in tasks:
         episodes, key = get_demos(suite, task, budget.demo_episodes, cfg)
         q = demo_quality(episodes)
         print(f"{args.suite}/{task}: {q['episodes']} episodes, {q['transitions']} transitions, "
               f"return {q['return_mean']:.2f}, success {q['success_rate']:.2f} (hash {key})", flush=True)
         if args.export:
-            dataset_id = f"diffrl-bench/{safe_name(args.suite)}-{safe_name(task)}-{args.budget}-v0"
+            dataset_id = ids[task]
             out = write_minari(episodes, Path(root).resolve(), dataset_id,
                                f"diffrl-bench's {args.suite}/{task} demonstrations ({args.budget} budget, "
                                f"cache key {key})")

@@ -30,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bench.data import Episode
+from bench.data import Episode, file_sha256
 from bench.errors import UserError
 
 KINDS = ("minari", "robomimic")
@@ -77,17 +77,14 @@ _DIGESTS: dict[tuple, str] = {}
 
 
 def path_sha256(path: Path) -> str:
-    """SHA-256 of a file, or of a folder's files (their relative names and bytes, sorted by name);
+    """SHA-256 of a file's or a folder's files' relative names and contents (sorted by name);
     remembered per (path, each file's size and mtime) within a process."""
     files = [path] if path.is_file() else sorted(p for p in path.rglob("*") if p.is_file())
     stamp = (str(path),) + tuple((str(f), f.stat().st_size, f.stat().st_mtime_ns) for f in files)
     if stamp not in _DIGESTS:
         h = hashlib.sha256()
-        for f in files:
-            h.update(str(f.relative_to(path) if f != path else f.name).encode() + b"\0")
-            with open(f, "rb") as fh:
-                for block in iter(lambda: fh.read(1 << 20), b""):
-                    h.update(block)
+        for f in files:  # each file's name and its own SHA-256
+            h.update(f"{f.relative_to(path) if f != path else f.name}\0{file_sha256(f)}\n".encode())
         _DIGESTS[stamp] = h.hexdigest()
     return _DIGESTS[stamp]
 
@@ -116,8 +113,8 @@ def read_source(src: DemoSource) -> list[Episode]:
 
 
 def read_minari(data_dir: Path) -> list[Episode]:
-    """Every episode of a local Minari dataset: observations (T, obs_dim) before each action (the final
-    observation is dropped), actions (T, act_dim), rewards (T,)."""
+    """Every episode of a local Minari dataset: observations (T, obs_dim) before each action, the last
+    one (T + 1) kept apart as the final observation, actions (T, act_dim), rewards (T,)."""
     import gymnasium as gym
 
     minari = _require("minari")
@@ -137,8 +134,6 @@ def read_minari(data_dir: Path) -> list[Episode]:
             out.append(Episode(np.asarray(ep.observations[:-1], np.float64), np.asarray(ep.actions, np.float64),
                                np.asarray(ep.rewards, np.float64), bool(ep.terminations[-1]), success,
                                np.asarray(ep.observations[-1], np.float64)))
-    except UserError:
-        raise
     except Exception as exc:
         raise UserError(f"{what}: an episode could not be read ({type(exc).__name__}: {exc})") from None
     return out

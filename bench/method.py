@@ -57,8 +57,12 @@ class TrialContext:
     env_spec: EnvSpec | None = None  # the env's own spec (with the trial's chunk settings)
     collectors: list[StepCollector] = field(default_factory=list)
     pretrain_seed: int = 0  # the seed behaviour cloning split and fitted the demos with
-    pretrain_holdout: float = 0.1  # fraction of demo episodes behaviour cloning held out
-    pretrain_config: Any = None  # behaviour cloning's PretrainConfig (its demonstrations' source among them)
+    pretrain_config: Any = None  # behaviour cloning's PretrainConfig: its demonstrations' source, its held-out share
+
+    @property
+    def pretrain_holdout(self) -> float:
+        """The fraction of demo episodes behaviour cloning held out."""
+        return self.pretrain_config.holdout if self.pretrain_config is not None else 0.0
 
     def step_collector(self) -> StepCollector:
         """A continuing-rollout collector over the training env; its collections stop at the budget."""

@@ -175,15 +175,20 @@ def demo_entry(suite, task: str, n_episodes: int, cfg: PretrainConfig | None = N
 _CHECKED: dict[tuple, int] = {}
 
 
+def _read_checked(suite, task: str, src: DemoSource) -> list:
+    """The episodes of a demonstration file, checked against (suite, task) (a UserError names what does not fit)."""
+    episodes = read_source(src)
+    check_episodes(episodes, suite.spec(task).obs_dim, suite.spec(task).act_dim, src.label)
+    return episodes
+
+
 def check_demo_file(suite, task: str, cfg: PretrainConfig) -> int:
-    """Read and check the demonstration file `cfg.demos` against (suite, task) before any work (a UserError
-    names what does not fit) -> its number of episodes; once per file content and task in a process."""
+    """Read and check the demonstration file `cfg.demos` against (suite, task) before any work -> its number
+    of episodes; once per file content and task in a process."""
     src = demo_source(cfg, suite, task)
     key = (suite.name, task, stable_hash(identity(src)))
     if key not in _CHECKED:
-        episodes = read_source(src)
-        check_episodes(episodes, suite.spec(task).obs_dim, suite.spec(task).act_dim, src.label)
-        _CHECKED[key] = len(episodes)
+        _CHECKED[key] = len(_read_checked(suite, task, src))
     return _CHECKED[key]
 
 
@@ -192,8 +197,8 @@ def pretrained_entry(suite, task: str, spec, family: str, settings: PolicySettin
     """-> (cache key, cache path) of the pretrained policy `pretrain` returns for these arguments;
     builds nothing (`bench run --dry-run` tells cached entries from ones to build)."""
     key_obj = {"suite": suite.name, "task": task, "demos": demo_entry(suite, task, n_demos, settings.pretrain)[1],
-               "family": family,
-               "steps": steps, "seed": seed, "spec": asdict(spec), "settings": settings.as_key(family)}
+               "family": family, "steps": steps, "seed": seed, "spec": asdict(spec),
+               "settings": settings.as_key(family)}
     if device != "cpu":
         key_obj["device"] = torch.device(device).type
     key = stable_hash(key_obj)
@@ -207,11 +212,7 @@ def get_demos(suite, task: str, n_episodes: int, cfg: PretrainConfig | None = No
     src = demo_source(cfg, suite, task) if cfg is not None else None
 
     def build(p):
-        if src is None:
-            episodes = suite.demos(task, n_episodes, prov["seed"])
-        else:
-            episodes = read_source(src)
-            check_episodes(episodes, suite.spec(task).obs_dim, suite.spec(task).act_dim, src.label)
+        episodes = suite.demos(task, n_episodes, prov["seed"]) if src is None else _read_checked(suite, task, src)
         save_episodes(p, episodes, {**prov, **({"path": str(src.path)} if src else {}),
                                     "quality": demo_quality(episodes)})
 

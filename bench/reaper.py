@@ -37,8 +37,8 @@ def _stat(pid: int) -> tuple[int, int] | None:
     return int(fields[1]), int(fields[19])
 
 
-def descendants(pid: int) -> dict[int, int]:
-    """{pid: start time} of every live descendant of `pid` (one scan of /proc)."""
+def descendants(*pids: int) -> dict[int, int]:
+    """{pid: start time} of every live descendant of `pids` (one scan of /proc)."""
     parent_of: dict[int, tuple[int, int]] = {}
     for entry in os.listdir("/proc"):
         if entry.isdigit() and (st := _stat(int(entry))) is not None:
@@ -46,7 +46,7 @@ def descendants(pid: int) -> dict[int, int]:
     children: dict[int, list[int]] = {}
     for child, (ppid, _) in parent_of.items():
         children.setdefault(ppid, []).append(child)
-    out, todo = {}, [pid]
+    out, todo = {}, list(pids)
     while todo:
         for child in children.get(todo.pop(), []):
             if child not in out:
@@ -62,8 +62,7 @@ def _alive(known: dict[int, int]) -> dict[int, int]:
 def reap(known: dict[int, int]) -> None:
     """SIGTERM every process of `known` still alive with its start time (and their descendants now), then
     SIGKILL those alive GRACE_S later."""
-    for pid in list(_alive(known)):
-        known.update(descendants(pid))
+    known.update(descendants(*_alive(known)))
     for sig in (signal.SIGTERM, signal.SIGKILL):
         for pid in _alive(known):
             try:

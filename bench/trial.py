@@ -96,7 +96,7 @@ def _build(spec: TrialSpec):
                        group_state_seed=derive_seed(spec.suite, spec.task, spec.seed, "groups"),
                        pretrained=not from_scratch, env_seed=derive_seed(spec.suite, spec.task, spec.seed, "env"),
                        env_spec=env_spec, pretrain_seed=plan.pretrain_seed,
-                       pretrain_holdout=settings.pretrain.holdout, pretrain_config=settings.pretrain)
+                       pretrain_config=settings.pretrain)
     policy.to_device(device)  # before the method copies it (frozen copies land on the device too)
     method = method_cls(cfg, ctx)
     move_nets(method, device)  # critics and anything else the method built

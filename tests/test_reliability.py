@@ -422,8 +422,9 @@ def _ray_started(cache: Path) -> bool:
 
 @pytest.mark.parametrize("point", ["while Ray starts", "mid-trial"])
 def test_no_ray_process_outlives_a_killed_sweep_by_more_than_a_few_seconds(point, tmp_path):
-    """SIGKILL leaves the driver no chance to shut Ray down: Ray's own fate sharing must end its GCS,
-    raylet and workers (with ray.init's defaults a local instance's processes die with their driver)."""
+    """SIGKILL leaves the driver no chance to shut Ray down. While Ray starts, its own fate sharing ends its
+    processes; mid-trial a worker used to run on for up to a minute, and the watchdog beside the local
+    instance (bench.reaper) now ends the GCS, raylet and workers."""
     results, cache = tmp_path / "results", tmp_path / "cache"
     ray_sweep = [a for a in SWEEP if a not in ("--scheduler", "serial")] + ["--workers", "2"]
     proc = subprocess.Popen(BENCH + ray_sweep + ["--results", str(results)], env=_env(cache), cwd=REPO,
