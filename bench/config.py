@@ -22,12 +22,19 @@ class Budget:
     name: str
     env_steps: int  # fine-tuning env steps per trial (equal for every method)
     eval_every: int  # env steps between evaluations (the pretrained policy is evaluated at step 0)
-    eval_episodes: int
+    eval_episodes: int  # episodes of each evaluation before the last
     demo_episodes: int
     pretrain_steps: int  # cap on behaviour-cloning gradient steps (early stopping on held-out loss)
     seeds: int  # default number of seeds
     # Rollout size applied to every method alike: each method takes the fields it declares (Method.rollout_fields).
     rollout: dict[str, int] = field(default_factory=dict)
+    # episodes of the last evaluation, the one results are ranked on (0: eval_episodes). Its first eval_episodes
+    # episodes are an ordinary evaluation's, the same states and noise; the rest start from further states.
+    final_eval_episodes: int = 0
+
+    @property
+    def last_eval_episodes(self) -> int:
+        return self.final_eval_episodes or self.eval_episodes
 
 
 BUDGETS: dict[str, Budget] = {
@@ -37,9 +44,9 @@ BUDGETS: dict[str, Budget] = {
                {"n_envs": 8, "n_steps": 16, "batch_size": 256, "update_epochs": 2,
                 "n_groups": 4, "group_size": 4}),
         Budget("quick", 40_000, 8_000, 64, 200, 20_000, 3,
-               {"n_envs": 32, "n_steps": 32, "batch_size": 1024, "n_groups": 8, "group_size": 8}),
-        Budget("standard", 1_000_000, 50_000, 100, 1_000, 50_000, 5, {}),
-        Budget("paper", 10_000_000, 200_000, 200, 4_000, 100_000, 10, {}),
+               {"n_envs": 32, "n_steps": 32, "batch_size": 1024, "n_groups": 8, "group_size": 8}, 200),
+        Budget("standard", 1_000_000, 50_000, 100, 1_000, 50_000, 5, {}, 200),
+        Budget("paper", 10_000_000, 200_000, 200, 4_000, 100_000, 10, {}, 200),
     ]
 }
 
@@ -62,6 +69,9 @@ def customize_budget(budget: Budget, overrides: dict[str, str]) -> Budget:
         if not 1 <= getattr(out, f) <= BUDGET_MAX[f]:
             raise UserError(f"--set budget.{f}={getattr(out, f)}: must be a positive integer, "
                             f"at most {BUDGET_MAX[f]:,}")
+    if not 0 <= out.final_eval_episodes <= BUDGET_MAX["eval_episodes"]:
+        raise UserError(f"--set budget.final_eval_episodes={out.final_eval_episodes}: must be 0 (as eval_episodes) "
+                        f"or a positive integer, at most {BUDGET_MAX['eval_episodes']:,}")
     return out
 
 

@@ -27,21 +27,28 @@ class Evaluator:
     """Evaluation of one (suite, task, seed): its env, state ids and common-random-number generator.
     env_spec: the env's spec with the trial's chunk settings (observation history is applied here)."""
 
-    def __init__(self, suite, task: str, env_spec, episodes: int, seed: int):
-        n_envs = min(episodes, suite.max_eval_envs)
+    def __init__(self, suite, task: str, env_spec, episodes: int, seed: int, last_episodes: int = 0,
+                 n_envs: int | None = None):
+        """episodes: each evaluation's; last_episodes: the last one's, when more (its first `episodes` are an
+        ordinary evaluation's: the envs run the same batches of states with the same noise); n_envs: the
+        parallel envs (default min(episodes, suite.max_eval_envs)), which fix how the noise is drawn."""
+        n_envs = n_envs or min(episodes, suite.max_eval_envs)
+        self.episodes, self.last_episodes = episodes, max(episodes, last_episodes)
         self.env = wrap_env(suite.make_eval_env(task, n_envs, derive_seed(suite.name, task, "eval-env")), env_spec)
-        self.state_ids = eval_state_ids(suite.name, task, episodes)
+        self.state_ids = eval_state_ids(suite.name, task, self.last_episodes)
         self.noise_seed = derive_seed(suite.name, task, seed, "eval-noise")
         self.generator = torch.Generator()
         self.end_on_success = env_spec.score == "success"
 
-    def run(self, normalizer: Normalizer, act: Callable[[torch.Tensor], torch.Tensor]
+    def run(self, normalizer: Normalizer, act: Callable[[torch.Tensor], torch.Tensor], last: bool = False
             ) -> tuple[np.ndarray, np.ndarray, int]:
-        """-> (returns (E,), successes (E,), env steps). `act` maps normalized observations to normalized
-        chunks and draws its noise from `self.generator`, reseeded here (common random numbers)."""
+        """-> (returns (E,), successes (E,), env steps), E = episodes (last_episodes when `last`). `act` maps
+        normalized observations to normalized chunks and draws its noise from `self.generator`, reseeded
+        here (common random numbers)."""
         self.generator.manual_seed(self.noise_seed)
+        ids = self.state_ids[:self.last_episodes if last else self.episodes]
         with torch.inference_mode():
-            return evaluate(self.env, normalizer, act, self.state_ids, end_on_success=self.end_on_success)
+            return evaluate(self.env, normalizer, act, ids, end_on_success=self.end_on_success)
 
     def close(self) -> None:
         self.env.close()
@@ -77,8 +84,9 @@ def evaluate_policy(path, suite_name: str | None = None, task: str | None = None
     policy, suite, task, seed = _target(path, suite_name, task, seed)
     prov = policy.provenance
     final = prov.get("final_evaluation", {})
-    episodes = episodes or int(final.get("eval_episodes") or suite.budget(get_budget("quick")).eval_episodes)
-    ev = Evaluator(suite, task, policy.env_spec, episodes, seed)
+    episodes = episodes or int(final.get("eval_episodes") or suite.budget(get_budget("quick")).last_eval_episodes)
+    # the trial's parallel envs, which fix how its noise was drawn (exports before they were recorded: the default)
+    ev = Evaluator(suite, task, policy.env_spec, episodes, seed, n_envs=final.get("eval_envs"))
     policy.generator = ev.generator
     try:
         rets, succ, steps = ev.run(policy.normalizer, policy.act_chunk)

@@ -124,8 +124,11 @@ def _hash(method_cls, cfg, settings: PolicySettings, budget: Budget, env_spec: E
     for name, default in method_cls.later_defaults.items():
         if fields_.get(name) == default:
             del fields_[name]
+    budget_fields = asdict(budget)
+    if not budget.final_eval_episodes:  # added later: at its default it leaves earlier hashes as they were
+        del budget_fields["final_eval_episodes"]
     return stable_hash({"method": fields_, "policy": settings.as_key(method_cls.policy_family),
-                        "budget": asdict(budget), "spec": asdict(env_spec)})
+                        "budget": budget_fields, "spec": asdict(env_spec)})
 
 
 def resolve_trial(spec: TrialSpec) -> TrialPlan:

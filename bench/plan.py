@@ -42,6 +42,7 @@ def trial_plan(spec: TrialSpec) -> dict[str, Any]:
             "iterations_are_lower_bound": method_cls.needs_group_resets,
             "env_steps_per_iteration": per_iteration, "env_steps": budget.env_steps, "eval_every": budget.eval_every,
             "eval_points": points, "eval_episodes": budget.eval_episodes,
+            "final_eval_episodes": budget.last_eval_episodes,
             "demo_episodes": demo_count(p),
             **({"demos": p.settings.pretrain.demos} if p.settings.pretrain.demos else {}),
             "bc_steps": None if p.from_scratch else budget.pretrain_steps}

@@ -117,12 +117,12 @@ def _run(spec: TrialSpec, t0: float):
     chash, cfg, settings = plan.config_hash, plan.cfg, plan.settings
     suite, policy_spec, budget = ctx.suite, ctx.policy_spec, ctx.budget
     policy, normalizer, counters, env = ctx.policy, ctx.normalizer, ctx.counters, ctx.env
-    evaluator = Evaluator(suite, spec.task, ctx.env_spec, budget.eval_episodes, spec.seed)
+    evaluator = Evaluator(suite, spec.task, ctx.env_spec, budget.eval_episodes, spec.seed, budget.last_eval_episodes)
     records: list[dict[str, Any]] = []
     curve: list[dict[str, Any]] = []  # one row per iteration (bench.curves)
     nfe_eval = 0
 
-    def evaluate_now(iteration: int, metrics: dict[str, float]):
+    def evaluate_now(iteration: int, metrics: dict[str, float], last: bool = False):
         nonlocal nfe_eval
         nfe_before = policy.nfe
         # common random numbers: every evaluation of a trial uses the same states and the same noise (the
@@ -131,7 +131,7 @@ def _run(spec: TrialSpec, t0: float):
         te = time.perf_counter()
         with timing.scope("eval"):
             rets, succ, eval_steps = evaluator.run(
-                normalizer, lambda o: method.act(o, policy_spec.eval_deterministic, evaluator.generator))
+                normalizer, lambda o: method.act(o, policy_spec.eval_deterministic, evaluator.generator), last)
             norm = suite.normalized_score(spec.task, rets, succ)
             common = COMMON_SAMPLERS[method.policy_family]
             if common == method.eval_sampler:  # the method's own sampler is its family's common one
@@ -139,7 +139,7 @@ def _run(spec: TrialSpec, t0: float):
             else:  # the same states and noise under the common sampler
                 parts = method.common_parts()
                 c_rets, c_succ, _ = evaluator.run(normalizer, lambda o: act_with(
-                    policy, parts, o, evaluator.generator, policy_spec.eval_deterministic))
+                    policy, parts, o, evaluator.generator, policy_spec.eval_deterministic), last)
                 c_norm = suite.normalized_score(spec.task, c_rets, c_succ)
         nfe_eval += policy.nfe - nfe_before
         records.append({
@@ -197,7 +197,7 @@ def _run(spec: TrialSpec, t0: float):
             if log:
                 log.log(curve[-1])
             if counters.env_steps >= next_eval or counters.env_steps >= budget.env_steps:
-                evaluate_now(iteration, metrics)
+                evaluate_now(iteration, metrics, last=counters.env_steps >= budget.env_steps)
                 if log:
                     log.log_eval(records[-1])
                 next_eval = next_eval_after(counters.env_steps, next_eval, budget.eval_every)
@@ -208,6 +208,7 @@ def _run(spec: TrialSpec, t0: float):
     if spec.export_dir:
         final = {k: records[-1][k] for k in ("env_steps", "normalized_score", "success_rate", "return_mean",
                                              "eval_episodes")}
+        final["eval_envs"] = evaluator.env.num_envs
         files["policy_file"] = export(spec, ctx, run_name(tid), method.policy_family, method.eval_parts(),
                                       {"trial_id": tid, "suite": spec.suite, "task": spec.task, "method": spec.method,
                                        "seed": spec.seed, "budget": spec.budget, "config_hash": chash,

@@ -228,7 +228,7 @@ class GymSuite(Suite):
 
     # 1,000-step episodes: a group iteration of 4 x 4 episodes is 16k env steps, so quick has 200k
     budget_overrides = {
-        "quick": {"env_steps": 200_000, "eval_every": 40_000, "eval_episodes": 16,
+        "quick": {"env_steps": 200_000, "eval_every": 50_000, "eval_episodes": 50,
                   "rollout": {"n_envs": 16, "n_steps": 64, "n_groups": 4, "group_size": 4}},
         "standard": {"eval_episodes": 50,
                      "rollout": {"n_envs": 40, "n_steps": 100, "n_groups": 4, "group_size": 4}},

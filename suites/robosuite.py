@@ -208,7 +208,7 @@ class RobosuiteSuite(Suite):
 
     # 100/200-step episodes: a group iteration of 4 x 4 episodes is at most 3.2k env steps
     budget_overrides = {
-        "quick": {"eval_episodes": 32, "demo_episodes": QUICK_DEMOS,
+        "quick": {"eval_episodes": 50, "demo_episodes": QUICK_DEMOS,
                   "rollout": {"n_envs": 16, "n_steps": 32, "n_groups": 4, "group_size": 4}},
         "standard": {"eval_episodes": 50,
                      "rollout": {"n_envs": 40, "n_steps": 100, "n_groups": 8, "group_size": 8}},
