@@ -83,6 +83,8 @@ def _parser() -> argparse.ArgumentParser:
     perf.add_argument("--methods", default="all")
     perf.add_argument("--budget", default="quick", help="sets the rollout size of every method")
     perf.add_argument("--iterations", type=int, default=2)
+    perf.add_argument("--threads", default="1", help="torch threads of each measured job (default: 1, as a "
+                      "sweep's trial; a different count may change results in the last bits)")
     perf.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE")
     perf.add_argument("--json", default=None, help="also write the numbers to this file")
     perf.add_argument("--trial", action="store_true",
@@ -383,12 +385,14 @@ def cmd_perf(args) -> None:
         raise UserError(f"--iterations must be a positive integer, got {args.iterations}")
     log = lambda s: print(s, flush=True)  # noqa: E731
     overrides = tuple(sorted(parse_sets(args.sets).items()))
+    threads = _positive_int(args.threads, "--threads")
     if args.trial:
         from bench.perf import run_trials
 
-        out = run_trials(args.suite, tasks, methods, args.budget, overrides, log=log)
+        out = run_trials(args.suite, tasks, methods, args.budget, overrides, log=log, threads=threads)
     else:
-        out = run_perf(args.suite, tasks, methods, args.budget, args.iterations, overrides, log=log)
+        out = run_perf(args.suite, tasks, methods, args.budget, args.iterations, overrides, log=log,
+                       threads=threads)
     if args.peers:
         from bench import perf_peers
 

@@ -65,7 +65,7 @@ def method_throughput(spec: TrialSpec, iterations: int = 2, warmup: int = 1) -> 
             "iterations": iterations, "env_steps": steps, "wall_s": wall, "env_steps_per_s": steps / wall,
             "chunk_steps": chunks[0] * ctx.env.num_envs, "act_steps": ctx.policy_spec.act_steps,
             "split_s": {k: split.get(k, 0.0) for k in timing.PHASES}, "nfe_per_env_step": nfe / max(steps, 1),
-            "peak_rss_mb": peak_rss_mb()}
+            "peak_rss_mb": peak_rss_mb(), "threads": torch.get_num_threads()}
 
 
 def _count_chunk_steps(env) -> list[int]:
@@ -104,7 +104,7 @@ def trial_split(spec: TrialSpec) -> dict[str, Any]:
             "build_s": build, "train_s": train, "eval_s": evaluation,
             "eval_split_s": {k: got.get(f"eval/{k}", 0.0) for k in ("env", "sample")},
             "eval_points": len(res.records), "eval_episodes": sum(r["eval_episodes"] for r in res.records),
-            "final_score": last["normalized_score"], "peak_rss_mb": peak_rss_mb()}
+            "final_score": last["normalized_score"], "peak_rss_mb": peak_rss_mb(), "threads": torch.get_num_threads()}
 
 
 def format_trial(r: dict[str, Any]) -> str:
@@ -142,16 +142,17 @@ def _in_subprocess(spec: TrialSpec, iterations: int, whole_trial: bool = False) 
 
 
 def run_trials(suite_name: str, tasks: list[str], methods: list[str], budget: str, overrides: tuple = (),
-               log=print) -> dict[str, Any]:
-    """`bench perf --trial`: one whole trial (seed 0) per task and method, each in a fresh process."""
+               log=print, threads: int = 1) -> dict[str, Any]:
+    """`bench perf --trial`: one whole trial (seed 0) per task and method, each in a fresh process with
+    `threads` torch threads."""
     from bench.numerics import machine_line
 
-    out: dict[str, Any] = {"machine": machine_line(1), "suite": suite_name, "budget": budget, "threads": 1,
+    out: dict[str, Any] = {"machine": machine_line(threads), "suite": suite_name, "budget": budget, "threads": threads,
                            "trials": []}
     log(out["machine"])
     for task in tasks:
         for m in methods:
-            row = _in_subprocess(TrialSpec(suite_name, task, m, 0, budget, overrides), 0, whole_trial=True)
+            row = _in_subprocess(TrialSpec(suite_name, task, m, 0, budget, overrides, threads), 0, whole_trial=True)
             row.setdefault("trial", f"{suite_name}/{task}/{m}/seed0")
             row.setdefault("budget", budget)
             out["trials"].append(row)
@@ -160,14 +161,14 @@ def run_trials(suite_name: str, tasks: list[str], methods: list[str], budget: st
 
 
 def run_perf(suite_name: str, tasks: list[str], methods: list[str], budget: str = "quick", iterations: int = 2,
-             overrides: tuple = (), log=print) -> dict[str, Any]:
+             overrides: tuple = (), log=print, threads: int = 1) -> dict[str, Any]:
     from bench.numerics import machine_line
     from bench.overrides import trial_config
     from bench.registry import SUITES
 
     suite = SUITES.get(suite_name)()
-    out: dict[str, Any] = {"machine": machine_line(1), "suite": suite_name, "budget": budget, "threads": 1,
-                           "ceilings": {}, "methods": []}
+    out: dict[str, Any] = {"machine": machine_line(threads), "suite": suite_name, "budget": budget,
+                           "threads": threads, "ceilings": {}, "methods": []}
     log(out["machine"])
     for task in tasks:
         for name, switch in suite.speedups().items():
@@ -179,7 +180,7 @@ def run_perf(suite_name: str, tasks: list[str], methods: list[str], budget: str 
         for m in methods:
             # the ceiling is measured right before each method, with that method's number of envs: this
             # machine's speed drifts by up to ~20% over minutes, so a ratio only holds for adjacent runs
-            spec = TrialSpec(suite_name, task, m, 0, budget, overrides)
+            spec = TrialSpec(suite_name, task, m, 0, budget, overrides, threads)
             _, method_cls, _, cfg, _ = trial_config(spec)
             n_envs = method_cls.n_envs(cfg)
             ceiling = env_ceiling(suite, task, n_envs)

@@ -259,13 +259,15 @@ def test_perf_command_writes_its_table(capfd, tmp_path):
 
 def test_perf_trial_mode_times_one_whole_trial_and_splits_it(capfd, tmp_path):
     """`bench perf --trial`: one whole trial, evaluations included, its time split into the build,
-    training's phases and evaluation (whose env stepping and sampling are kept out of training's)."""
+    training's phases and evaluation (whose env stepping and sampling are kept out of training's); with
+    --threads, the trial's process runs that many torch threads and the machine line says so."""
     out = tmp_path / "perf.json"
     rc, stdout, err = cli(capfd, "perf", "--trial", "--suite", "toy", "--tasks", "bandit", "--methods", "dppo",
-                          "--budget", "smoke", "--json", out)
+                          "--budget", "smoke", "--threads", "2", "--json", out)
     assert rc == 0, err
     data = json.loads(out.read_text())
     (row,) = data["trials"]
+    assert data["threads"] == row["threads"] == 2 and "2 torch thread(s) per job" in data["machine"]
     budget = BUDGETS["smoke"]
     assert "error" not in row and row["env_steps"] >= budget.env_steps
     assert row["eval_points"] == budget.env_steps // budget.eval_every + 1
@@ -275,6 +277,10 @@ def test_perf_trial_mode_times_one_whole_trial_and_splits_it(capfd, tmp_path):
     assert 0 < ev["env"] + ev["sample"] <= row["eval_s"] < row["wall_s"]
     assert abs(row["build_s"] + sum(train.values()) + row["eval_s"] - row["wall_s"]) < 1e-6
     assert stdout.splitlines()[0] == data["machine"] and "toy/bandit/dppo/seed0 (smoke)" in stdout
+    bad = tmp_path / "bad.json"
+    rc, _, err = cli(capfd, "perf", "--trial", "--suite", "toy", "--methods", "dppo", "--threads", "0", "--json", bad)
+    assert_user_error(rc, err, "--threads must be a positive integer")
+    assert not bad.exists()
 
 
 # ---------------------------------------------------------------------------------------------
