@@ -2,6 +2,7 @@
 metrics glossary, and the house rules (a short README without dates or commit hashes, no in-house words)."""
 
 import importlib.util
+import json
 import re
 from pathlib import Path
 
@@ -243,3 +244,17 @@ def test_the_performance_page_quotes_its_latest_bench_perf_run():
     text = (ROOT / "docs/notes/performance.md").read_text()
     source = re.search(r"From `(docs/notes/perf-[\d-]+\.json)`", text).group(1)
     assert mod.block(ROOT / source) in text
+
+
+def test_the_rsm_critic_notes_are_generated_from_their_runs():
+    """docs/notes/rsm-critics.md is scripts/rsm_critics.py's table of the runs in docs/notes/rsm-critics.json,
+    and the methods page quotes the toy preset's last measurement as that file holds it."""
+    spec = importlib.util.spec_from_file_location("rsm_critics", ROOT / "scripts/rsm_critics.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    runs = json.loads((ROOT / "docs/notes/rsm-critics.json").read_text())
+    assert (ROOT / "docs/notes/rsm-critics.md").read_text() == mod.table(runs)
+    last = next(r for r in runs if not r["settings"])["rows"][-1]
+    quoted = (f"at {last['env_steps']:,} env steps ({last['updates']} updates): within a row the learned Q's "
+              f"correlation with the true Q is {last['cand_row_corr']:+.2f}")
+    assert quoted in " ".join((ROOT / "docs/reference/methods.md").read_text().split())
