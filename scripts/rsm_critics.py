@@ -45,7 +45,7 @@ def measure(m, ctx, true_q, rows: int = 256) -> dict:
         t = torch.randint(0, m.actor.K, (rows,), generator=g)
         ab = m.actor.alphas_cumprod[t].view(-1, 1, 1)
         x_t = ab.sqrt() * chunk + (1 - ab).sqrt() * torch.randn(chunk.shape, generator=g)
-        x_wide, obs_wide, ab_wide = x_t.repeat_interleave(M, 0), b.obs.repeat_interleave(M, 0), ab.repeat_interleave(M, 0)
+        x_wide, obs_wide, ab_wide = (v.repeat_interleave(M, 0) for v in (x_t, b.obs, ab))
         eps2 = torch.randn(x_wide.shape, generator=g)
         cand = m.executed(((x_wide - (1 - ab_wide).sqrt() * eps2) / ab_wide.sqrt()).clamp(-1.0, 1.0))
         lq = combine_q(m.critic(obs_wide, cand)).double().view(rows, M)
