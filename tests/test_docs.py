@@ -258,3 +258,14 @@ def test_the_rsm_critic_notes_are_generated_from_their_runs():
     quoted = (f"at {last['env_steps']:,} env steps ({last['updates']} updates): within a row the learned Q's "
               f"correlation with the true Q is {last['cand_row_corr']:+.2f}")
     assert quoted in " ".join((ROOT / "docs/reference/methods.md").read_text().split())
+
+
+def test_the_two_thread_figures_are_those_of_their_bench_perf_runs():
+    """docs/notes/performance.md's threads 1 vs 2 figures equal the two `bench perf --json` files it names."""
+    text = " ".join((ROOT / "docs/notes/performance.md").read_text().split())
+    rows = {t: {r["method"]: r for r in json.loads((ROOT / f"docs/notes/perf-threads{t}-2026-12-21.json").read_text())
+                ["methods"]} for t in (1, 2)}
+    for m in ("dppo", "dsrl"):
+        a, b = rows[1][m]["env_steps_per_s"], rows[2][m]["env_steps_per_s"]
+        assert rows[1][m]["threads"] == 1 and rows[2][m]["threads"] == 2
+        assert f"{m} {a:,.0f} -> {b:,.0f} env steps/s (x{b / a:.2f})" in text
