@@ -248,7 +248,8 @@ def test_the_performance_page_quotes_its_latest_bench_perf_run():
 
 def test_the_rsm_critic_notes_are_generated_from_their_runs():
     """docs/notes/rsm-critics.md is scripts/rsm_critics.py's table of the runs in docs/notes/rsm-critics.json,
-    and the methods page quotes the toy preset's last measurement as that file holds it."""
+    and the methods page quotes the toy preset's last measurement and the utd 0.2 run's first and last ones
+    as that file holds them."""
     spec = importlib.util.spec_from_file_location("rsm_critics", ROOT / "scripts/rsm_critics.py")
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
@@ -257,7 +258,14 @@ def test_the_rsm_critic_notes_are_generated_from_their_runs():
     last = next(r for r in runs if not r["settings"])["rows"][-1]
     quoted = (f"at {last['env_steps']:,} env steps ({last['updates']} updates): within a row the learned Q's "
               f"correlation with the true Q is {last['cand_row_corr']:+.2f}")
-    assert quoted in " ".join((ROOT / "docs/reference/methods.md").read_text().split())
+    methods = " ".join((ROOT / "docs/reference/methods.md").read_text().split())
+    assert quoted in methods
+    ref = next(r for r in runs if r["settings"] == {"rsm.utd": "0.2"})["rows"]
+    first, end = ref[0], ref[-1]
+    quoted = (f"from {first['cand_row_corr']:+.2f} at {first['updates']:,} updates to {end['cand_row_corr']:+.2f} "
+              f"at {end['updates']:,}, and the learned weights' target from {first['target_learned_w']:.3f} to "
+              f"{end['target_learned_w']:.3f}")
+    assert quoted in methods
 
 
 def test_the_two_thread_figures_are_those_of_their_bench_perf_runs():
