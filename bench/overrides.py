@@ -108,13 +108,21 @@ class TrialPlan:
 
     @property
     def pretrain_seed(self) -> int:
-        return derive_seed(self.spec.suite, self.spec.task, self.spec.seed, "pretrain")
+        """The seed behaviour cloning fits this trial's start with: its own seed's, or seed 0's for every
+        seed with `policy.shared_start`."""
+        seed = 0 if self.settings.pretrain.shared_start else self.spec.seed
+        return derive_seed(self.spec.suite, self.spec.task, seed, "pretrain")
+
+    @property
+    def bc_steps(self) -> int:
+        """The gradient steps of this trial's behaviour cloning (its family's recipe, else the budget's)."""
+        return self.settings.pretrain.bc_steps(self.method_cls.policy_family, self.budget.pretrain_steps)
 
     def pretrain_args(self, device: str = "cpu") -> tuple:
         """The arguments of `bench.pretrain.pretrain` (and `pretrained_entry`) for this trial's shared
         pretrained policy: (suite, task, policy-facing spec, family, settings, steps, demos, seed, device)."""
         return (self.suite, self.spec.task, self.policy_spec, self.method_cls.policy_family, self.settings,
-                self.budget.pretrain_steps, self.budget.demo_episodes, self.pretrain_seed, device)
+                self.bc_steps, self.budget.demo_episodes, self.pretrain_seed, device)
 
 
 def _hash(method_cls, cfg, settings: PolicySettings, budget: Budget, env_spec: EnvSpec) -> str:
@@ -170,7 +178,8 @@ def validate_spec(spec: TrialSpec) -> None:
                             f"set it with --set {spec.method}.{name}=<one of them>")
     settings = policy_settings(suite, spec.task, p_over)
     for part in fields(settings):  # the families', the pretraining's and the chunk's settings
-        check_ranges("policy", getattr(settings, part.name), {})
+        sub = getattr(settings, part.name)
+        check_ranges("policy", sub, getattr(sub, "RANGES", {}))
     on_cpu = spec.device == "cpu" or (spec.device == "auto" and not torch.cuda.is_available())
     if settings.diffusion.precision == "bf16" and method_cls.policy_family == "diffusion" and on_cpu:
         from bench.numerics import bf16_native

@@ -45,7 +45,8 @@ def trial_plan(spec: TrialSpec) -> dict[str, Any]:
             "final_eval_episodes": budget.last_eval_episodes,
             "demo_episodes": demo_count(p),
             **({"demos": p.settings.pretrain.demos} if p.settings.pretrain.demos else {}),
-            "bc_steps": None if p.from_scratch else budget.pretrain_steps}
+            "bc_steps": None if p.from_scratch else p.bc_steps,
+            **({"shared_start": True} if p.settings.pretrain.shared_start and not p.from_scratch else {})}
 
 
 def demo_count(p) -> int | None:

@@ -61,6 +61,21 @@ class PretrainConfig:
     check_every: int = 1000
     patience: int = 3
     min_delta: float = 0.01
+    # The fit's length per family, in gradient steps (0: the budget's `pretrain_steps`): each family's recipe
+    # sits where its own curve levels off (docs/reference/pretraining.md).
+    diffusion_bc_steps: int = 0
+    gaussian_bc_steps: int = 0
+    flow_bc_steps: int = 0
+    # Every seed of a (task, family) fine-tunes seed 0's start, as DPPO fine-tunes its seeds from one
+    # pretrained checkpoint; off: each trial seed fits its own start.
+    shared_start: bool = False
+
+    RANGES: ClassVar[dict[str, tuple[int, int]]] = {
+        f"{f}_bc_steps": (0, 10**8) for f in ("diffusion", "gaussian", "flow")}
+
+    def bc_steps(self, family: str, budget_steps: int) -> int:
+        """The gradient steps `family`'s fit runs: its own recipe length, else the budget's."""
+        return getattr(self, f"{family}_bc_steps", 0) or budget_steps
 
 
 def bc_lr(cfg: PretrainConfig, step: int, steps: int) -> float:
@@ -100,16 +115,25 @@ class PolicySettings:
     # settings added after results were first published: left out of hashes (and metadata) while at
     # their defaults, so existing cache keys, config hashes and reference tables stay valid
     LATER_DEFAULTS: ClassVar[dict[tuple[str, str], Any]] = {
-        ("diffusion", "precision"): "fp32", ("pretrain", "demos"): "", ("pretrain", "demo_obs_keys"): ()}
+        ("diffusion", "precision"): "fp32", ("pretrain", "demos"): "", ("pretrain", "demo_obs_keys"): (),
+        ("pretrain", "diffusion_bc_steps"): 0, ("pretrain", "gaussian_bc_steps"): 0, ("pretrain", "flow_bc_steps"): 0,
+        ("pretrain", "shared_start"): False}
     # parts added with a family that only that family reads: in the key of its own family's policies only
     FAMILY_PARTS: ClassVar[dict[str, str]] = {"flow": "flow"}
 
-    def as_key(self, family: str | None = None) -> dict[str, Any]:
+    def as_key(self, family: str | None = None, policy: bool = False) -> dict[str, Any]:
         """asdict() for hashing and metadata: later-added settings appear only when not at their default,
-        and a family's own part (`flow`) only for that family."""
+        a family's own part (`flow`) and its own recipe length only for that family. `policy`: the
+        pretrained policy's cache key, which holds the steps and seed these settings resolve to instead
+        of the settings that choose them (so a shared start is the seed-0 trial's own cached start)."""
         d = asdict(self)
+        for other in FAMILIES:
+            if other != family or policy:
+                del d["pretrain"][f"{other}_bc_steps"]
+        if policy:
+            del d["pretrain"]["shared_start"]
         for (part, name), default in self.LATER_DEFAULTS.items():
-            if d[part][name] == default:
+            if name in d[part] and d[part][name] == default:
                 del d[part][name]
         if self.pretrain.demos:  # a demonstration file is named by its content, not its path
             d["pretrain"]["demos"] = demo_identity(self.pretrain)
@@ -198,7 +222,7 @@ def pretrained_entry(suite, task: str, spec, family: str, settings: PolicySettin
     builds nothing (`bench run --dry-run` tells cached entries from ones to build)."""
     key_obj = {"suite": suite.name, "task": task, "demos": demo_entry(suite, task, n_demos, settings.pretrain)[1],
                "family": family, "steps": steps, "seed": seed, "spec": asdict(spec),
-               "settings": settings.as_key(family)}
+               "settings": settings.as_key(family, policy=True)}
     if device != "cpu":
         key_obj["device"] = torch.device(device).type
     key = stable_hash(key_obj)

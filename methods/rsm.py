@@ -176,16 +176,26 @@ class RSM(OffPolicyMethod):
             descend(alpha_loss, self.alpha_opt)
         return stats
 
-    def reweighted_loss(self, obs: torch.Tensor, chunk: torch.Tensor, alpha: torch.Tensor) -> torch.Tensor:
-        """The RSM loss at obs (B, obs_dim) for current-policy chunks (B, H, Da) (see the module doc)."""
-        B, M, gen = obs.shape[0], self.cfg.candidates, self.ctx.generator
-        t = torch.randint(0, self.actor.K, (B,), generator=gen)
+    def candidates(self, chunk: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """Noise chunks (B, H, Da) to a random step and draw the candidates of each row ->
+        (t (B,), x_t (B, H, Da), eps2 (B*M, H, Da), candidates (B*M, H, Da) in the action box); row i's
+        M candidates are rows i*M .. i*M + M - 1 (drawn from the trial's generator in this order)."""
+        M, gen = self.cfg.candidates, self.ctx.generator
+        t = torch.randint(0, self.actor.K, (chunk.shape[0],), generator=gen)
         ab = self.actor.alphas_cumprod[t].view(-1, 1, 1)
         x_t = ab.sqrt() * chunk + (1 - ab).sqrt() * torch.randn(chunk.shape, generator=gen)
-        x_wide, obs_wide, ab_wide = x_t.repeat_interleave(M, 0), obs.repeat_interleave(M, 0), ab.repeat_interleave(M, 0)
+        x_wide, ab_wide = x_t.repeat_interleave(M, 0), ab.repeat_interleave(M, 0)
         eps2 = torch.randn(x_wide.shape, generator=gen)
         with torch.no_grad():
             cand = ((x_wide - (1 - ab_wide).sqrt() * eps2) / ab_wide.sqrt()).clamp(-1.0, 1.0)
+        return t, x_t, eps2, cand
+
+    def reweighted_loss(self, obs: torch.Tensor, chunk: torch.Tensor, alpha: torch.Tensor) -> torch.Tensor:
+        """The RSM loss at obs (B, obs_dim) for current-policy chunks (B, H, Da) (see the module doc)."""
+        B, M = obs.shape[0], self.cfg.candidates
+        t, x_t, eps2, cand = self.candidates(chunk)
+        obs_wide = obs.repeat_interleave(M, 0)
+        with torch.no_grad():
             score = combine_q(self.critic(obs_wide, self.executed(cand))) * (self.cfg.weight_scale / alpha)
             w = torch.softmax(score.view(B, M), 1).view(-1, 1, 1)
         # the M copies of a row share x_t, t and s, so the denoiser runs once per row (the reference runs it

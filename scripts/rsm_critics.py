@@ -41,13 +41,9 @@ def measure(m, ctx, true_q, rows: int = 256) -> dict:
     with torch.no_grad():
         b = m.replay.sample(rows, g)
         q_data, tq_data = combine_q(m.critic(b.obs, b.act.flatten(1))).double(), true_q(b.obs, b.act.flatten(1))
-        chunk, M = m.best_of(b.obs, None), m.cfg.candidates
-        t = torch.randint(0, m.actor.K, (rows,), generator=g)
-        ab = m.actor.alphas_cumprod[t].view(-1, 1, 1)
-        x_t = ab.sqrt() * chunk + (1 - ab).sqrt() * torch.randn(chunk.shape, generator=g)
-        x_wide, obs_wide, ab_wide = (v.repeat_interleave(M, 0) for v in (x_t, b.obs, ab))
-        eps2 = torch.randn(x_wide.shape, generator=g)
-        cand = m.executed(((x_wide - (1 - ab_wide).sqrt() * eps2) / ab_wide.sqrt()).clamp(-1.0, 1.0))
+        M = m.cfg.candidates
+        *_, cand = m.candidates(m.best_of(b.obs, None))
+        obs_wide, cand = b.obs.repeat_interleave(M, 0), m.executed(cand)
         lq = combine_q(m.critic(obs_wide, cand)).double().view(rows, M)
         tq = true_q(obs_wide, cand).view(rows, M)
     g.set_state(state)

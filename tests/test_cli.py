@@ -318,6 +318,21 @@ def test_manipulation_trains_on_at_least_100_demonstrations_from_quick_up(suite_
         assert all(p["demo_episodes"] >= least for p in plan["pretraining"])
 
 
+def test_the_plan_states_each_familys_recipe_and_one_build_per_shared_start(capfd, tmp_path):
+    rc, out, err = cli(capfd, "run", "--suite", "toy", "--tasks", "reach", "--methods", "grpo,gaussian_ppo",
+                       "--seeds", "3", "--budget", "smoke", "--results", tmp_path / "r", "--dry-run", "--json",
+                       "--set", "policy.diffusion_bc_steps=900", "--set", "policy.shared_start=true")
+    assert rc == 0, err
+    plan = json.loads(out)
+    steps = {(t["method"], t["seed"]): t["bc_steps"] for t in plan["trials"]}
+    assert {s for (m, _), s in steps.items() if m == "grpo"} == {900}
+    assert {s for (m, _), s in steps.items() if m == "gaussian_ppo"} == {300}  # smoke's own
+    assert all(t["shared_start"] for t in plan["trials"])
+    assert sorted((p["family"], p["seed"], p["bc_steps"]) for p in plan["pretraining"]) == [
+        ("diffusion", 0, 900), ("gaussian", 0, 300)]  # one start per family for the three seeds
+    assert not (tmp_path / "r").exists()
+
+
 def test_custom_budget_is_typed_validated_recorded_and_hashed(capfd, tmp_path):
     base = ["run", "--suite", "toy", "--tasks", "bandit", "--methods", "dppo", "--seeds", "1", "--budget", "smoke",
             "--results", tmp_path / "r"]

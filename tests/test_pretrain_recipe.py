@@ -57,3 +57,47 @@ def test_the_ema_copies_the_weights_until_ema_start(tmp_path, monkeypatch):
     bc_curve(*_args(60)[:8], every=30, score=score)
     policy, _, _, _ = pretrain(*_args(30, ema=0.5))  # the decay is irrelevant before ema_start (50)
     assert all(torch.equal(a, b) for a, b in zip(seen[0], policy.parameters()))
+
+
+def _plan(method="grpo", seed=0, **sets):
+    over = tuple(sorted((f"policy.{k}", str(v)) for k, v in sets.items()))
+    return resolve_trial(TrialSpec("toy", "reach", method, seed, "smoke", over))
+
+
+def test_each_family_runs_its_own_recipe_length_and_the_rest_keep_the_budgets():
+    budget = _plan().budget.pretrain_steps
+    sets = {"diffusion_bc_steps": 700}
+    assert _plan("grpo", **sets).pretrain_args()[5] == 700  # a diffusion method
+    assert _plan("gaussian_ppo", **sets).pretrain_args()[5] == budget  # another family: unchanged
+    assert _plan("reinflow", flow_bc_steps=500).pretrain_args()[5] == 500
+    # another family's length leaves a trial's name (its config hash) as it was
+    assert _plan("gaussian_ppo", **sets).config_hash == _plan("gaussian_ppo").config_hash
+    assert _plan("grpo", **sets).config_hash != _plan("grpo").config_hash
+
+
+def test_the_recipe_length_is_the_steps_run(tmp_path, monkeypatch):
+    monkeypatch.setenv("DIFFRL_BENCH_CACHE", str(tmp_path))
+    _, _, info, _ = pretrain(*_plan(diffusion_bc_steps=130, ema_start=50).pretrain_args())
+    assert info["bc_steps"] == info["kept_step"] == 130
+
+
+def test_a_shared_start_is_seed_0s_cached_start_for_every_seed(tmp_path, monkeypatch):
+    from bench.pretrain import pretrained_entry
+
+    monkeypatch.setenv("DIFFRL_BENCH_CACHE", str(tmp_path))
+    own = [pretrained_entry(*_plan(seed=s).pretrain_args())[0] for s in (0, 1)]
+    shared = [pretrained_entry(*_plan(seed=s, shared_start="true").pretrain_args())[0] for s in (0, 1, 2)]
+    assert own[0] != own[1]  # by default each seed fits its own start
+    assert shared == [own[0]] * 3  # shared: every seed's entry is seed 0's own, one build for all
+    assert _plan(seed=1, shared_start="true").config_hash != _plan(seed=1).config_hash  # rows tell them apart
+    a, _, _, _ = pretrain(*_plan(seed=1, shared_start="true", ema_start=50).pretrain_args())
+    b, _, _, _ = pretrain(*_plan(seed=0, ema_start=50).pretrain_args())
+    assert weights_sha256(a) == weights_sha256(b)
+
+
+def test_a_recipe_length_outside_its_range_is_one_line():
+    from bench.errors import UserError
+    from bench.overrides import validate_spec
+
+    with pytest.raises(UserError, match=r"diffusion_bc_steps=-5 is outside its range"):
+        validate_spec(TrialSpec("toy", "reach", "grpo", 0, "smoke", (("policy.diffusion_bc_steps", "-5"),)))
