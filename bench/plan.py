@@ -66,10 +66,16 @@ class MeasuredCosts:
     """From finished trials: (suite, method, budget) and (suite, method) -> median env steps per wall
     second of a trial without the pretraining it built (training and evaluations included; the budget's
     own where measured, since evaluation and start-up weigh more in a small budget); (suite, family) ->
-    median seconds to build a shared pretrained policy."""
+    median seconds per behaviour-cloning step of a shared pretrained policy's build (a build's time
+    grows with its recipe length)."""
 
     speeds: dict[tuple[str, ...], float] = field(default_factory=dict)
-    pretrain_s: dict[tuple[str, str], float] = field(default_factory=dict)
+    pretrain_step_s: dict[tuple[str, str], float] = field(default_factory=dict)
+
+    def build_s(self, suite: str, family: str, bc_steps: int) -> float | None:
+        """Estimated seconds to build a policy of `bc_steps` BC steps (None: none measured)."""
+        per_step = self.pretrain_step_s.get((suite, family))
+        return None if per_step is None else round(per_step * bc_steps, 1)
 
 
 def measured_costs(dirs: list[Path]) -> MeasuredCosts:
@@ -83,7 +89,7 @@ def measured_costs(dirs: list[Path]) -> MeasuredCosts:
     for d in dirs:
         try:  # any schema version: only these columns are read
             df = res.load(Path(d))[["suite", "method", "budget", "trial_id", "status", "eval_index", "env_steps",
-                                    "wall_s", "pretrain_s"]]
+                                    "wall_s", "pretrain_s", "meta"]]
         except Exception:  # missing or unreadable: no costs from it
             continue
         ok = df[df["status"] == "ok"]
@@ -93,10 +99,19 @@ def measured_costs(dirs: list[Path]) -> MeasuredCosts:
             if r.wall_s - built > 0:  # by budget too: a smaller budget's fixed costs weigh more per env step
                 for key in ((r.suite, r.method), (r.suite, r.method, r.budget)):
                     rates.setdefault(key, []).append(float(r.env_steps) / (r.wall_s - built))
-            if built > 0 and r.method in METHODS.names():
-                builds.setdefault((r.suite, METHODS.get(r.method).policy_family), []).append(built)
+            steps = _bc_steps(r.meta) if built > 0 and r.method in METHODS.names() else 0
+            if steps:
+                builds.setdefault((r.suite, METHODS.get(r.method).policy_family), []).append(built / steps)
     return MeasuredCosts({k: float(np.median(v)) for k, v in rates.items()},
                          {k: float(np.median(v)) for k, v in builds.items()})
+
+
+def _bc_steps(meta: str) -> int:
+    """The BC steps a row's pretrained policy ran (0: not recorded)."""
+    try:
+        return int(json.loads(meta).get("pretrain", {}).get("bc_steps") or 0)
+    except (TypeError, ValueError, AttributeError):
+        return 0
 
 
 def pending_pretraining(grid: list[TrialSpec], costs: MeasuredCosts) -> list[dict[str, Any]]:
@@ -117,7 +132,7 @@ def pending_pretraining(grid: list[TrialSpec], costs: MeasuredCosts) -> list[dic
         seen.add(key)
         out.append({"suite": spec.suite, "task": spec.task, "seed": spec.seed, "family": family, "cache_key": key,
                     "demo_episodes": demo_count(p), "bc_steps": args[5], "path": str(path),
-                    "estimated_s": costs.pretrain_s.get((suite.name, family))})
+                    "estimated_s": costs.build_s(suite.name, family, args[5])})
     return out
 
 

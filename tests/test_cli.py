@@ -376,6 +376,10 @@ def test_build_progress_is_printed_and_the_plan_counts_pretraining_to_build(capf
     assert build_s > 0 and plan["pretraining_without_estimate"] == 0
     trials_s = sum(t["estimated_s"] for t in plan["trials"])
     assert plan["estimated_wall_s"] == pytest.approx((trials_s + build_s) / plan["workers"], abs=0.1)
+    rc, out, _ = cli(capfd, *base, "--seeds", "2", "--dry-run", "--json", "--set", "policy.diffusion_bc_steps=600")
+    longer = json.loads(out)["pretraining"]  # twice smoke's 300 steps: twice the build
+    assert [b["bc_steps"] for b in longer] == [600, 600]
+    assert longer[1]["estimated_s"] == pytest.approx(2 * build_s, abs=0.2)
 
 
 def test_eta_counts_pretraining_still_to_build_and_learns_from_finished_work(tmp_path):
