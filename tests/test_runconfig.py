@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 
 from bench.cli import _parser, main
-from bench.cli_help import EXAMPLES
+from bench.cli_parser import EXAMPLES
 
 ROOT = Path(__file__).resolve().parent.parent
 
