@@ -24,7 +24,7 @@ class Budget:
     eval_every: int  # env steps between evaluations (the pretrained policy is evaluated at step 0)
     eval_episodes: int  # episodes of each evaluation before the last
     demo_episodes: int
-    pretrain_steps: int  # cap on behaviour-cloning gradient steps (early stopping on held-out loss)
+    pretrain_steps: int  # behaviour-cloning gradient steps (all run; a family may set its own: PretrainConfig)
     seeds: int  # default number of seeds
     # Rollout size applied to every method alike: each method takes the fields it declares (Method.rollout_fields).
     rollout: dict[str, int] = field(default_factory=dict)

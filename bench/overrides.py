@@ -12,7 +12,7 @@ import torch
 
 from bench.config import Budget, apply_overrides, customize_budget, get_budget, stable_hash
 from bench.errors import UserError
-from bench.pretrain import PolicySettings
+from bench.pretrain import FAMILIES, PolicySettings
 from bench.ranges import check_ranges
 from bench.registry import METHODS, SUITES
 from bench.seeding import derive_seed
@@ -40,10 +40,12 @@ def variant_label(spec: TrialSpec) -> str:
     """The settings a trial was given beyond its method's defaults (its --set items that apply to it), as
     the report labels its row: "" or e.g. "actor_lr=1e-5, policy.denoising_steps=10"."""
     over = dict(spec.overrides)
-    names = {f.name for f in fields(METHODS.get(spec.method).Config)}
+    method_cls = METHODS.get(spec.method)
+    names = {f.name for f in fields(method_cls.Config)}
     mine, pol = split_overrides(over, spec.method)
+    others = {f"{f}_bc_steps" for f in FAMILIES if f != method_cls.policy_family}  # another family's fit
     items = [f"{k}={_canonical(v)}" for k, v in sorted(mine.items()) if k in names]
-    items += [f"policy.{k}={_canonical(v)}" for k, v in sorted(pol.items())]
+    items += [f"policy.{k}={_canonical(v)}" for k, v in sorted(pol.items()) if k not in others]
     items += [f"{k}={_canonical(v)}" for k, v in sorted(over.items()) if k.startswith("budget.")]
     return ", ".join(items)
 

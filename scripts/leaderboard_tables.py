@@ -195,6 +195,19 @@ REFERENCES = {
 }
 
 
+def provenance(df) -> str:
+    """One line on what a reference's rows were run with: the code's commit, the day, the demonstrations per
+    task and the final evaluation's episodes (older references predate today's protocol; this says how)."""
+    meta = df["meta"].map(json.loads)
+    revs = ", ".join(sorted({m.get("git_rev", "?")[:7] for m in meta}))
+    demos = ", ".join(str(n) for n in sorted({m["budget_spec"]["demo_episodes"] for m in meta}))
+    final = ", ".join(str(int(n)) for n in sorted(set(df.sort_values("eval_index").groupby("trial_id")
+                                                       ["eval_episodes"].last())))
+    day = str(df["finished_at"].max())[:10]
+    return (f"Run at commit {revs}, finished {day}: the budget's {demos} demonstrations per task, a final evaluation "
+            f"of {final} episodes.")
+
+
 def references_doc(results_root: Path) -> str:
     """The whole of `docs/results/reference-sweeps.md` from `results_root`/reference-*/."""
     intro = (
@@ -203,14 +216,17 @@ def references_doc(results_root: Path) -> str:
         "reports (`reports/reference-*/`). They are small: a change to the code is checked against them, and a "
         "change that moves their numbers is written in `docs/changelog.md`. Each cell is one run's normalized "
         "score at env step 0 (the shared checkpoint under the method's own evaluation sampler) -> at its final "
-        "evaluation. One to three seeds: indicative only, never a ranking.")
+        "evaluation. One to three seeds: indicative only, never a ranking. Each sweep says when and with what it ran: "
+        "one run before today's protocol (100 demonstrations per manipulation task, a 200-episode final "
+        "evaluation) shows what that code gave, not what today's gives, until it is rerun.")
     parts = ["# Reference sweeps", textwrap.fill(intro, 108, break_on_hyphens=False)]
     for name, command in REFERENCES.items():
         d = results_root / name
         if not (d / "results.parquet").exists():
             continue
-        r = runs(load(d))
-        parts += [f"## `results/{name}/`", f"`{command}`"]
+        df = load(d)
+        r = runs(df)
+        parts += [f"## `results/{name}/`", f"`{command}`", provenance(df)]
         for suite in sorted(r["suite"].unique()):
             parts.append(run_tables(r, suite))
     return "\n\n".join(parts) + "\n"

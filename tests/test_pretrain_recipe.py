@@ -73,6 +73,10 @@ def test_each_family_runs_its_own_recipe_length_and_the_rest_keep_the_budgets():
     # another family's length leaves a trial's name (its config hash) as it was
     assert _plan("gaussian_ppo", **sets).config_hash == _plan("gaussian_ppo").config_hash
     assert _plan("grpo", **sets).config_hash != _plan("grpo").config_hash
+    from bench.overrides import variant_label  # and the report names only the family it lengthens
+
+    assert variant_label(_plan("gaussian_ppo", **sets).spec) == ""
+    assert variant_label(_plan("grpo", **sets).spec) == "policy.diffusion_bc_steps=700"
 
 
 def test_the_recipe_length_is_the_steps_run(tmp_path, monkeypatch):
