@@ -77,7 +77,7 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--ray-address", default=None, help="join this Ray cluster (default: start a local one)")
     run.add_argument("--scheduler", default=None, choices=["ray", "serial"], help="(default: ray)")
     run.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
-                     help="override a setting: key (every method that has it), method.key, or policy.key")
+                     help="override a setting: key (every method that has it), method.key, policy.key or budget.key")
     run.add_argument("--sweep", dest="sweeps", action="append", default=[], metavar="KEY=a,b,c",
                      help="run each value as its own variant (a --set key; repeat for a grid of them)")
     run.add_argument("--threads", type=int, default=None, help="torch threads per trial (default: 1)")
