@@ -41,10 +41,14 @@ class StepBatch:
     episode_successes: list[bool] = field(default_factory=list)
 
 
-def _act(env: ChunkVecEnv, normalizer: Normalizer, chunks: torch.Tensor):
+def _act(env: ChunkVecEnv, normalizer: Normalizer, chunks: torch.Tensor, active: np.ndarray | None = None):
+    """Execute chunks (N, Ta, Da); `active` (N,) bool: only those envs step (None, or an env without
+    `partial_steps`: all of them)."""
     a = normalizer.unact(chunks[:, : env.spec.act_steps]).double().numpy()
     with phase("env"):
-        return env.step_chunk(a)
+        if active is None or not env.partial_steps:
+            return env.step_chunk(a)
+        return env.step_chunk(a, active)
 
 
 def _sample(policy_fn: PolicyFn, obs: torch.Tensor):
@@ -152,21 +156,25 @@ class EpisodeBatch:
 
 def collect_episodes(env: ChunkVecEnv, normalizer: Normalizer, policy_fn: PolicyFn, state_ids: np.ndarray,
                      counters: Counters | None = None, keep: bool = True, active: np.ndarray | None = None,
-                     max_chunk_steps: int | None = None, end_on_success: bool = False) -> EpisodeBatch:
+                     max_chunk_steps: int | None = None, end_on_success: bool = False,
+                     skip_ended: bool = False) -> EpisodeBatch:
     """Run exactly one episode in every env, env i starting from state_ids[i]. Envs whose episode
     ended keep stepping (autoreset) but their steps are masked out and not counted. Sampled under
     inference mode; the batch holds ordinary tensors.
 
     active (N,) bool: envs outside it run no episode (all masked, nothing counted); max_chunk_steps:
     episodes are cut after that many chunk steps (the end of a trial's budget); end_on_success: an
-    episode ends at the chunk of its first success (Meta-World's evaluator's terminate-on-success)."""
+    episode ends at the chunk of its first success (Meta-World's evaluator's terminate-on-success);
+    skip_ended: envs whose episode ended are not simulated further where the env allows it (the policy
+    still sees every env, so its noise draws and the live envs' results are the same either way; the
+    ended envs' autoresets, which draw fresh states, are left out)."""
     return ordinary_tensors(_collect_episodes(env, normalizer, policy_fn, state_ids, counters, keep, active,
-                                              max_chunk_steps, end_on_success))
+                                              max_chunk_steps, end_on_success, skip_ended))
 
 
 @torch.inference_mode()
 def _collect_episodes(env, normalizer, policy_fn, state_ids, counters, keep, active, max_chunk_steps,
-                      end_on_success) -> EpisodeBatch:
+                      end_on_success, skip_ended=False) -> EpisodeBatch:
     n = env.num_envs
     obs = normalizer.obs(torch.as_tensor(env.reset(state_ids), dtype=torch.float32))
     alive = np.ones(n, bool) if active is None else np.asarray(active, bool).copy()
@@ -178,7 +186,7 @@ def _collect_episodes(env, normalizer, policy_fn, state_ids, counters, keep, act
     while alive.any() and (max_chunk_steps is None or t < max_chunk_steps):
         t += 1
         chunks, extras = _sample(policy_fn, obs)
-        res = _act(env, normalizer, chunks)
+        res = _act(env, normalizer, chunks, alive.copy() if skip_ended else None)
         if counters is not None:
             counters.env_steps += int(res.steps[alive].sum())
         returns += res.reward * alive
@@ -211,7 +219,7 @@ def evaluate(env: ChunkVecEnv, normalizer: Normalizer, act_fn: Callable[[torch.T
         ids = state_ids[start:start + env.num_envs]
         ids = np.resize(ids, env.num_envs)  # a last partial batch is padded by repeating its ids
         b = collect_episodes(env, normalizer, lambda o: (act_fn(o), {}), ids, keep=False,
-                             end_on_success=end_on_success)
+                             end_on_success=end_on_success, skip_ended=True)
         k = min(env.num_envs, len(state_ids) - start)
         rets.append(b.returns[:k]), succ.append(b.successes[:k])
         steps += int(b.env_steps[:k].sum())

@@ -59,6 +59,9 @@ class ChunkVecEnv(ABC):
 
     num_envs: int
     spec: EnvSpec
+    # True where step_chunk takes `active`: the harness's evaluation then stops simulating envs whose
+    # episode has ended (their steps would be masked out anyway)
+    partial_steps: ClassVar[bool] = False
 
     @abstractmethod
     def reset(self, state_ids: np.ndarray | None = None) -> np.ndarray: ...
@@ -69,7 +72,9 @@ class ChunkVecEnv(ABC):
 
     @abstractmethod
     def step_chunk(self, actions: np.ndarray) -> ChunkStep:
-        """actions: (n_envs, act_steps, act_dim) in the env's own action units."""
+        """actions: (n_envs, act_steps, act_dim) in the env's own action units. Where `partial_steps`, an
+        optional `active` (n_envs,) bool leaves the envs outside it as they are: no step, zero reward and
+        steps, their current observation as obs and final_obs."""
 
     def get_state(self) -> dict | None:
         """A snapshot of everything that determines future step_chunk/reset(None) outputs: each
@@ -141,6 +146,10 @@ class ObsHistory(ChunkVecEnv):
         self.To = spec.cond_steps
         self.hist = np.zeros((env.num_envs, self.To, spec.obs_dim))
 
+    @property
+    def partial_steps(self) -> bool:
+        return self.env.partial_steps
+
     def reseed(self, seed):
         self.env.reseed(seed)
 
@@ -149,8 +158,8 @@ class ObsHistory(ChunkVecEnv):
         self.hist[:] = obs[:, None]
         return self.hist.reshape(self.num_envs, -1).copy()
 
-    def step_chunk(self, actions):
-        res = self.env.step_chunk(actions)
+    def step_chunk(self, actions, active=None):
+        res = self.env.step_chunk(actions) if active is None else self.env.step_chunk(actions, active)
         final = np.concatenate([self.hist[:, 1:], res.final_obs[:, None]], 1)
         ended = res.terminated | res.truncated
         self.hist = np.where(ended[:, None, None], res.obs[:, None], final)
@@ -177,6 +186,8 @@ class GymChunkVecEnv(ChunkVecEnv):
     and `restore_fn(env, dict)`, which set_state calls on an env just reset with reset_to(env, 0),
     so attributes an episode creates (and views into simulator memory) already exist."""
 
+    partial_steps = True
+
     def __init__(self, envs: list[Any], spec: EnvSpec, seed: int, reset_to, success_fn=None,
                  snapshot_fn: Callable[[Any], dict] | None = None,
                  restore_fn: Callable[[Any, dict], None] | None = None):
@@ -201,12 +212,15 @@ class GymChunkVecEnv(ChunkVecEnv):
                 self._t[i] = 0
         return self._obs.copy()
 
-    def step_chunk(self, actions):
+    def step_chunk(self, actions, active=None):
         n, d = self.num_envs, self.spec.obs_dim
         out = ChunkStep(np.zeros((n, d)), np.zeros(n), np.zeros(n, bool), np.zeros(n, bool),
                         np.zeros((n, d)), np.zeros(n, bool), np.zeros(n, np.int64))
         for i, env in enumerate(self.envs):
             obs = self._obs[i]
+            if active is not None and not active[i]:
+                out.final_obs[i] = obs
+                continue
             for a in actions[i]:
                 obs, r, term, trunc, info = env.step(a)
                 self._t[i] += 1

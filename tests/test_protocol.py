@@ -88,9 +88,9 @@ def test_gym_training_episodes_run_to_their_natural_end(monkeypatch):
         restarts.append(self)
         orig_restart(self)
 
-    def track(self, actions):
+    def track(self, actions, active=None):
         t_before = self._t.copy()
-        out = orig_step(self, actions)
+        out = orig_step(self, actions, active)
         if self.num_envs == 2:  # the training env (the evaluation env has 3)
             for i in np.flatnonzero(out.terminated | out.truncated):
                 ended.append((int(t_before[i] + out.steps[i]), bool(out.terminated[i])))
@@ -141,6 +141,62 @@ class _WalkEnv(ChunkVecEnv):
         out.final_obs[:, 0] = self.x
         out.obs[:, 0] = self.x
         return out
+
+
+class _FallEnv:
+    """A gymnasium-style env: a 1-D walk that terminates once |x| > 0.5, succeeds once x > 0.3, and is cut
+    at 30 steps: episodes end at different steps, by termination, success or the time limit."""
+
+    def __init__(self):
+        self.x, self.calls = 0.0, 0
+
+    def reset_to(self, state_id):
+        self.x = float(np.random.default_rng(state_id).uniform(-0.3, 0.3))
+        return np.array([self.x, 0.0])
+
+    def step(self, a):
+        self.calls += 1
+        self.x += 0.2 * float(a[0])
+        return np.array([self.x, 1.0]), -abs(self.x), abs(self.x) > 0.5, False, {"success": self.x > 0.3}
+
+    def close(self):
+        pass
+
+
+def _fall_env(n):
+    from bench.suite import wrap_env
+
+    spec = EnvSpec("fall", 2, 1, 30, horizon_steps=3, act_steps=3, cond_steps=2, score="success")
+    envs = [_FallEnv() for _ in range(n)]
+    return wrap_env(GymChunkVecEnv(envs, spec, 0, lambda env, s: env.reset_to(s)), spec), envs
+
+
+@pytest.mark.parametrize("end_on_success", [False, True])
+def test_ended_evaluation_episodes_are_not_simulated_and_nothing_else_changes(end_on_success):
+    """Evaluation stops stepping envs whose episode ended (their steps were masked out): the same
+    returns, successes, lengths and counted env steps bit for bit, and only the counted steps simulated."""
+    from bench.rollout import collect_episodes
+
+    norm = Normalizer.from_bounds((-1.0, -1.0), (1.0, 1.0), 1).tile(2)  # two stacked observations
+    ids, gen = np.arange(8) + 50, torch.Generator()
+
+    def act(obs):
+        return torch.randn(obs.shape[0], 3, 1, generator=gen) + 0.4 * obs[:, :1, None]
+
+    got = {}
+    for skip in (False, True):
+        env, envs = _fall_env(8)
+        gen.manual_seed(3)
+        b = collect_episodes(env, norm, lambda o: (act(o), {}), ids, keep=False, end_on_success=end_on_success,
+                             skip_ended=skip)
+        got[skip] = (b.returns, b.successes, b.lengths, b.env_steps, sum(e.calls for e in envs))
+    (r0, s0, l0, n0, sim0), (r1, s1, l1, n1, sim1) = got[False], got[True]
+    assert np.array_equal(r0, r1) and np.array_equal(s0, s1) and np.array_equal(l0, l1) and np.array_equal(n0, n1)
+    assert len(set(l0.tolist())) > 1 and sim1 == n1.sum() < sim0  # episodes ended apart; fewer simulated
+    env, envs = _fall_env(4)
+    gen.manual_seed(3)
+    _, _, counted = evaluate(env, norm, act, ids, end_on_success=end_on_success)
+    assert sum(e.calls for e in envs) == counted  # the harness's evaluation skips ended envs
 
 
 def test_ending_evaluation_episodes_at_first_success_keeps_every_success():
