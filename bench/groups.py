@@ -70,7 +70,7 @@ def group_rollout(ctx, policy_fn: PolicyFn, n_groups: int, group_size: int, iter
                                             ctx.policy_spec.act_steps)
     active = np.arange(n_groups * group_size) < n_active * group_size
     eps = collect_episodes(ctx.env, ctx.normalizer, policy_fn, ids, ctx.counters, active=active,
-                           max_chunk_steps=max_chunk_steps)
+                           max_chunk_steps=max_chunk_steps, skip_ended=True)
     rule = score_rule if score_rule != "auto" else ctx.policy_spec.score
     scores = episode_scores(eps.returns, eps.successes, rule).reshape(n_groups, group_size)[:n_active]
     adv, degenerate = group_advantages(scores, adv_mode, quasi_p, adv_clip, ddof=ddof)
