@@ -74,9 +74,9 @@ def _count_chunk_steps(env) -> list[int]:
     references count them, though an episode that ends inside a chunk executes fewer."""
     count, step = [0], env.step_chunk
 
-    def counted(actions):
+    def counted(actions, *active):  # `active` where the env takes it (ChunkVecEnv.partial_steps)
         count[0] += 1
-        return step(actions)
+        return step(actions, *active)
 
     env.step_chunk = counted
     return count

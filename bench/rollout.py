@@ -159,15 +159,15 @@ def collect_episodes(env: ChunkVecEnv, normalizer: Normalizer, policy_fn: Policy
                      max_chunk_steps: int | None = None, end_on_success: bool = False,
                      skip_ended: bool = False) -> EpisodeBatch:
     """Run exactly one episode in every env, env i starting from state_ids[i]. Envs whose episode
-    ended keep stepping (autoreset) but their steps are masked out and not counted. Sampled under
-    inference mode; the batch holds ordinary tensors.
+    ended keep stepping (autoreset) but their steps are masked out and not counted, unless skip_ended.
+    Sampled under inference mode; the batch holds ordinary tensors.
 
     active (N,) bool: envs outside it run no episode (all masked, nothing counted); max_chunk_steps:
     episodes are cut after that many chunk steps (the end of a trial's budget); end_on_success: an
     episode ends at the chunk of its first success (Meta-World's evaluator's terminate-on-success);
     skip_ended: envs whose episode ended are not simulated further where the env allows it (the policy
     still sees every env, so its noise draws and the live envs' results are the same either way; the
-    ended envs' autoresets, which draw fresh states, are left out)."""
+    autoreset in the chunk where an episode ends still happens, the later ones do not)."""
     return ordinary_tensors(_collect_episodes(env, normalizer, policy_fn, state_ids, counters, keep, active,
                                               max_chunk_steps, end_on_success, skip_ended))
 

@@ -197,6 +197,14 @@ def test_ended_evaluation_episodes_are_not_simulated_and_nothing_else_changes(en
     gen.manual_seed(3)
     _, _, counted = evaluate(env, norm, act, ids, end_on_success=end_on_success)
     assert sum(e.calls for e in envs) == counted  # the harness's evaluation skips ended envs
+    from bench.perf import _count_chunk_steps  # bench perf's counting wrapper passes the mask on
+
+    env, envs = _fall_env(8)
+    chunks = _count_chunk_steps(env)
+    gen.manual_seed(3)
+    b = collect_episodes(env, norm, lambda o: (act(o), {}), ids, keep=False, end_on_success=end_on_success,
+                         skip_ended=True)
+    assert chunks[0] == b.lengths.max() and sum(e.calls for e in envs) == b.env_steps.sum()
 
 
 def test_ending_evaluation_episodes_at_first_success_keeps_every_success():
