@@ -277,3 +277,15 @@ def test_the_two_thread_figures_are_those_of_their_bench_perf_runs():
         a, b = rows[1][m]["env_steps_per_s"], rows[2][m]["env_steps_per_s"]
         assert rows[1][m]["threads"] == 1 and rows[2][m]["threads"] == 2
         assert f"{m} {a:,.0f} -> {b:,.0f} env steps/s (x{b / a:.2f})" in text
+
+def test_the_quoted_80k_curves_are_the_json_s():
+    """docs/reference/pretraining.md quotes the `to 80k` diffusion curves point by point: they are bc-curves.json's."""
+    rows = json.loads((ROOT / "docs/results/bc-curves.json").read_text())
+    text = (ROOT / "docs/reference/pretraining.md").read_text()
+    quoted = re.findall(r"^- (pick-place|push), seed (\d): ([\d / ]+)$", text, re.M)
+    assert len(quoted) == 4
+    for task, seed, points in quoted:
+        got = sorted((r["bc_steps"], r["normalized_score"]) for r in rows if r.get("label") == "to 80k"
+                     and r["task"] == f"{task}-v3" and r["seed"] == int(seed) and r["family"] == "diffusion")
+        assert [f"{v:.0f}" for _, v in got] == points.split(" / "), (task, seed)
+        assert [s for s, _ in got] == list(range(10_000, 80_001, 10_000))
