@@ -12,7 +12,7 @@ import torch
 
 from bench.config import Budget, apply_overrides, customize_budget, get_budget, stable_hash
 from bench.errors import UserError
-from bench.pretrain import FAMILIES, PolicySettings
+from bench.pretrain import FAMILY_NAMES, PolicySettings, bc_steps_field
 from bench.ranges import check_ranges
 from bench.registry import METHODS, SUITES
 from bench.seeding import derive_seed
@@ -43,7 +43,7 @@ def variant_label(spec: TrialSpec) -> str:
     method_cls = METHODS.get(spec.method)
     names = {f.name for f in fields(method_cls.Config)}
     mine, pol = split_overrides(over, spec.method)
-    others = {f"{f}_bc_steps" for f in FAMILIES if f != method_cls.policy_family}  # another family's fit
+    others = {bc_steps_field(f) for f in FAMILY_NAMES if f != method_cls.policy_family}  # another family's fit
     items = [f"{k}={_canonical(v)}" for k, v in sorted(mine.items()) if k in names]
     items += [f"policy.{k}={_canonical(v)}" for k, v in sorted(pol.items()) if k not in others]
     items += [f"{k}={_canonical(v)}" for k, v in sorted(over.items()) if k.startswith("budget.")]

@@ -28,6 +28,13 @@ from bench.policies.gaussian import GaussianConfig, GaussianPolicy
 from bench.progress import Ticker, note
 from bench.seeding import derive_seed
 
+FAMILY_NAMES = ("diffusion", "gaussian", "flow")  # the policy families (FAMILIES below maps them to classes)
+
+
+def bc_steps_field(family: str) -> str:
+    """The PretrainConfig field that sets `family`'s own recipe length."""
+    return f"{family}_bc_steps"
+
 
 @dataclass(frozen=True)
 class PretrainConfig:
@@ -70,12 +77,11 @@ class PretrainConfig:
     # pretrained checkpoint; off: each trial seed fits its own start.
     shared_start: bool = False
 
-    RANGES: ClassVar[dict[str, tuple[int, int]]] = {
-        f"{f}_bc_steps": (0, 10**8) for f in ("diffusion", "gaussian", "flow")}
+    RANGES: ClassVar[dict[str, tuple[int, int]]] = {bc_steps_field(f): (0, 10**8) for f in FAMILY_NAMES}
 
     def bc_steps(self, family: str, budget_steps: int) -> int:
         """The gradient steps `family`'s fit runs: its own recipe length, else the budget's."""
-        return getattr(self, f"{family}_bc_steps", 0) or budget_steps
+        return getattr(self, bc_steps_field(family), 0) or budget_steps
 
 
 def bc_lr(cfg: PretrainConfig, step: int, steps: int) -> float:
@@ -116,8 +122,7 @@ class PolicySettings:
     # their defaults, so existing cache keys, config hashes and reference tables stay valid
     LATER_DEFAULTS: ClassVar[dict[tuple[str, str], Any]] = {
         ("diffusion", "precision"): "fp32", ("pretrain", "demos"): "", ("pretrain", "demo_obs_keys"): (),
-        ("pretrain", "diffusion_bc_steps"): 0, ("pretrain", "gaussian_bc_steps"): 0, ("pretrain", "flow_bc_steps"): 0,
-        ("pretrain", "shared_start"): False}
+        ("pretrain", "shared_start"): False, **{("pretrain", bc_steps_field(f)): 0 for f in FAMILY_NAMES}}
     # parts added with a family that only that family reads: in the key of its own family's policies only
     FAMILY_PARTS: ClassVar[dict[str, str]] = {"flow": "flow"}
 
@@ -127,9 +132,9 @@ class PolicySettings:
         pretrained policy's cache key, which holds the steps and seed these settings resolve to instead
         of the settings that choose them (so a shared start is the seed-0 trial's own cached start)."""
         d = asdict(self)
-        for other in FAMILIES:
+        for other in FAMILY_NAMES:
             if other != family or policy:
-                del d["pretrain"][f"{other}_bc_steps"]
+                del d["pretrain"][bc_steps_field(other)]
         if policy:
             del d["pretrain"]["shared_start"]
         for (part, name), default in self.LATER_DEFAULTS.items():
@@ -162,6 +167,7 @@ class PolicySettings:
 FAMILIES: dict[str, tuple[type, type]] = {"diffusion": (DiffusionConfig, DiffusionPolicy),
                                           "gaussian": (GaussianConfig, GaussianPolicy),
                                           "flow": (FlowConfig, FlowPolicy)}
+assert tuple(FAMILIES) == FAMILY_NAMES
 
 
 def build_policy(family: str, settings: PolicySettings, spec) -> torch.nn.Module:
