@@ -289,3 +289,13 @@ def test_the_quoted_80k_curves_are_the_json_s():
                      and r["task"] == f"{task}-v3" and r["seed"] == int(seed) and r["family"] == "diffusion")
         assert [f"{v:.0f}" for _, v in got] == points.split(" / "), (task, seed)
         assert [s for s, _ in got] == list(range(10_000, 80_001, 10_000))
+
+
+def test_the_quoted_evaluation_timings_are_the_json_s():
+    """docs/notes/performance.md quotes the before / after seconds of docs/notes/eval-skip-2026-12-21.json."""
+    runs = json.loads((ROOT / "docs/notes/eval-skip-2026-12-21.json").read_text())["runs"]
+    text = (ROOT / "docs/notes/performance.md").read_text()
+    for r in runs:
+        line = (f"{r['success_rate']:.0%} success): {r['before_s']:.1f} s -> {r['after_s']:.1f} s "
+                f"(x{r['before_s'] / r['after_s']:.2f})")
+        assert r["identical_output"] and line in text, line
